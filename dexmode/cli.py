@@ -1,0 +1,211 @@
+"""The `dexmode` command: the roof that wires the services together.
+
+Sub-commands live next to the code they drive (``sim/cli.py``, ``services/*/cli.py``) and import
+their heavy dependencies inside the command, so ``dexmode --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+app = typer.Typer(help="DexMoDE: MoDE-VLA + IMCopilot for bimanual dexterous manipulation.", no_args_is_help=True)
+episodes_app = typer.Typer(help="Inspect and delete logged episodes (Redis Streams).", no_args_is_help=True)
+health_app = typer.Typer(help="Health probes (used by compose healthchecks).", no_args_is_help=True)
+serve_app = typer.Typer(help="Run a service.", no_args_is_help=True)
+app.add_typer(episodes_app, name="episodes")
+app.add_typer(health_app, name="health")
+app.add_typer(serve_app, name="serve")
+
+
+def _fail(message: str) -> None:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(1)
+
+
+def _mount(parent: typer.Typer, name: str, module: str, attr: str, help: str) -> None:
+    """Mount a sub-app; a Typer with a single command is mounted as that command (``serve vla``)."""
+    sub = getattr(importlib.import_module(module), attr)
+    commands = getattr(sub, "registered_commands", [])
+    if len(commands) == 1 and not getattr(sub, "registered_groups", []):
+        parent.command(name, help=commands[0].help or help, context_settings=commands[0].context_settings)(
+            commands[0].callback
+        )
+    else:
+        parent.add_typer(sub, name=name, help=help)
+
+
+_MOUNTS: list[tuple[str, str, str, str, str]] = [
+    # (parent, name, module, attribute, help)
+    ("root", "sim", "sim.cli", "app", "The MuJoCo robot: info, render, bench."),
+    ("root", "model", "services.vla_server.model.cli", "app", "MoDE-VLA model tools."),
+    ("serve", "vla", "services.vla_server.cli", "app", "Serve MoDE-VLA over gRPC."),
+    ("serve", "copilot", "services.copilot_server.cli", "serve_app", "Serve IMCopilot skills over gRPC."),
+    ("serve", "robot", "services.robot_gateway.cli", "app", "Run the robot gateway (control loop, REST)."),
+    ("root", "vla", "services.vla_server.cli", "ping_app", "VLA client tools."),
+    ("root", "copilot", "services.copilot_server.cli", "ping_app", "Copilot client tools."),
+    ("train", "copilot", "services.copilot_server.cli", "train_app", "Train an IMCopilot skill."),
+    ("eval", "copilot", "services.copilot_server.cli", "eval_app", "Evaluate IMCopilot skills."),
+]
+_PARENTS: dict[str, typer.Typer] = {"root": app, "serve": serve_app}
+
+
+def _mount_all() -> None:
+    for parent_name, name, module, attr, help in _MOUNTS:
+        if parent_name not in _PARENTS:
+            _PARENTS[parent_name] = typer.Typer(no_args_is_help=True)
+            app.add_typer(_PARENTS[parent_name], name=parent_name, help=f"{parent_name.capitalize()} things.")
+        try:
+            _mount(_PARENTS[parent_name], name, module, attr, help)
+        except (ModuleNotFoundError, AttributeError) as exc:
+            # Only a part of the tree that is not built yet may be missing; say so instead of hiding it.
+            missing = f"{module}.{attr}"
+
+            def unavailable(_missing: str = missing, _exc: str = str(exc)) -> None:
+                _fail(f"this command is not available in this install ({_missing}: {_exc})")
+
+            _PARENTS[parent_name].command(name, help=f"[unavailable] {help}")(unavailable)
+
+
+@app.command()
+def up(
+    only: Annotated[list[str] | None, typer.Option("--only", help="Start only these services (and dependencies).")] = None,
+    log_dir: Annotated[Path, typer.Option(help="Per-service logs.")] = Path("out/logs"),
+) -> None:
+    """Start the services of docker-compose.yml as local processes; Ctrl-C stops them all."""
+    from dexmode.launcher import LaunchError, Launcher, run_forever
+
+    _setup_logging()
+    launcher = Launcher(only=only, log_dir=log_dir)
+    try:
+        launcher.start(on_healthy=lambda n: typer.echo(f"[up] {n} healthy"))
+    except LaunchError as exc:
+        _fail(str(exc))
+    typer.echo(f"[up] all healthy; REDIS_URL={launcher.redis_url}; logs in {log_dir}/ — Ctrl-C to stop")
+    raise typer.Exit(run_forever(launcher))
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="Where the demo writes its outputs.")] = Path("out"),
+    seconds: Annotated[float, typer.Option(help="Episode length in seconds.")] = 10.0,
+) -> None:
+    """Run the most complete main job on the embedded default and print what it did."""
+    from dexmode.demo import run_demo
+
+    _setup_logging()
+    raise typer.Exit(run_demo(out=out, seconds=seconds))
+
+
+@health_app.command("grpc")
+def health_grpc(target: str, timeout: float = 2.0) -> None:
+    """Exit 0 when grpc.health.v1 at TARGET says SERVING."""
+    from dexmode.health import grpc_serving
+
+    raise typer.Exit(0 if grpc_serving(target, timeout) else 1)
+
+
+@health_app.command("http")
+def health_http(url: str, timeout: float = 2.0) -> None:
+    """Exit 0 when GET URL answers 2xx."""
+    from dexmode.health import http_ok
+
+    raise typer.Exit(0 if http_ok(url, timeout) else 1)
+
+
+@health_app.command("redis")
+def health_redis(url: str, timeout: float = 2.0) -> None:
+    """Exit 0 when Redis at URL answers PING."""
+    from dexmode.health import redis_ok
+
+    raise typer.Exit(0 if redis_ok(url, timeout) else 1)
+
+
+def _reader(redis_url: str | None) -> Any:
+    import os
+
+    from services.common.episode_log import EpisodeReader
+
+    url = redis_url or os.environ.get("REDIS_URL")
+    if not url:
+        _fail("no Redis to read: pass --redis-url or set REDIS_URL (the embedded Redis of `dexmode up` prints it)")
+    return EpisodeReader(url)
+
+
+RedisOpt = Annotated[str | None, typer.Option("--redis-url", help="Redis URL (default: $REDIS_URL).")]
+
+
+@episodes_app.command("list")
+def episodes_list(redis_url: RedisOpt = None, as_json: Annotated[bool, typer.Option("--json")] = False) -> None:
+    """List logged episodes, newest last."""
+    from services.common.errors import DexmodeError
+
+    try:
+        rows = _reader(redis_url).list_episodes()
+    except (DexmodeError, OSError) as exc:
+        _fail(str(exc))
+    if as_json:
+        typer.echo(json.dumps([_jsonable(r) for r in rows], indent=2))
+        return
+    for r in rows:
+        d = _jsonable(r)
+        typer.echo("  ".join(f"{k}={d[k]}" for k in ("id", "task", "status", "n_frames") if k in d) or str(d))
+
+
+@episodes_app.command("show")
+def episodes_show(episode_id: str, redis_url: RedisOpt = None) -> None:
+    """A summary of one episode: ticks, duration, events, cameras, first/last step."""
+    from services.common.errors import DexmodeError
+
+    try:
+        summary = _reader(redis_url).summary(episode_id)
+    except (DexmodeError, OSError, LookupError) as exc:
+        _fail(str(exc))
+    typer.echo(json.dumps(_jsonable(summary), indent=2))
+
+
+@episodes_app.command("delete")
+def episodes_delete(episode_id: str, redis_url: RedisOpt = None) -> None:
+    """Delete an episode and all its streams (explicit; nothing else removes them)."""
+    from services.common.errors import DexmodeError
+
+    try:
+        _reader(redis_url).delete(episode_id)
+    except (DexmodeError, OSError, LookupError) as exc:
+        _fail(str(exc))
+    typer.echo(f"deleted episode {episode_id}")
+
+
+def _jsonable(obj: Any) -> Any:
+    import dataclasses
+
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {k: _jsonable(v) for k, v in dataclasses.asdict(obj).items()}
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, bytes):
+        return obj.decode(errors="replace")
+    return obj
+
+
+def _setup_logging() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+_mount_all()
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,119 @@
+"""Read docker-compose.yml into typed service specs: the single source of truth for `dexmode up`."""
+
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+COMPOSE_FILE = Path(__file__).resolve().parent.parent / "docker-compose.yml"
+_VAR = re.compile(r"\$\{(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?::?-(?P<default>[^}]*))?\}")
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    """One compose service as the local launcher sees it.
+
+    Attributes:
+        name: compose service name.
+        command: argv, with ``${VAR:-default}`` already interpolated.
+        environment: env vars, interpolated.
+        depends_on: services that must be healthy first.
+        healthcheck: argv of the healthcheck test (``CMD`` form), or empty.
+        interval_s / retries / start_period_s: healthcheck timing.
+        image: the image name (``redis*`` images are embedded locally).
+    """
+
+    name: str
+    command: tuple[str, ...]
+    environment: Mapping[str, str] = field(default_factory=dict)
+    depends_on: tuple[str, ...] = ()
+    healthcheck: tuple[str, ...] = ()
+    interval_s: float = 2.0
+    retries: int = 30
+    start_period_s: float = 0.0
+    image: str = ""
+
+    @property
+    def is_redis(self) -> bool:
+        return self.image.startswith("redis")
+
+
+def interpolate(text: str, env: Mapping[str, str]) -> str:
+    """Compose-style ``${VAR}``/``${VAR:-default}`` interpolation."""
+    return _VAR.sub(lambda m: env.get(m["name"]) or (m["default"] or ""), text)
+
+
+def _duration(value: str | int | float | None, default: float) -> float:
+    if value is None:
+        return default
+    if isinstance(value, int | float):
+        return float(value)
+    m = re.fullmatch(r"([0-9.]+)(ms|s|m)?", value.strip())
+    if not m:
+        raise ValueError(f"bad duration {value!r}")
+    scale = {"ms": 1e-3, "s": 1.0, "m": 60.0, None: 1.0}[m[2]]
+    return float(m[1]) * scale
+
+
+def load_compose(path: Path = COMPOSE_FILE, env: Mapping[str, str] | None = None) -> dict[str, ServiceSpec]:
+    """Parse the compose file into ``ServiceSpec`` s, in file order."""
+    env = dict(os.environ if env is None else env)
+    doc = yaml.safe_load(path.read_text())
+    specs: dict[str, ServiceSpec] = {}
+    for name, svc in doc["services"].items():
+        cmd = svc.get("command", [])
+        if isinstance(cmd, str):
+            cmd = cmd.split()
+        environment = {k: interpolate(str(v), env) for k, v in (svc.get("environment") or {}).items()}
+        deps = svc.get("depends_on") or []
+        hc = svc.get("healthcheck") or {}
+        test = list(hc.get("test") or [])
+        if test and test[0] in ("CMD", "CMD-SHELL"):
+            test = test[1:] if test[0] == "CMD" else ["sh", "-c", " ".join(test[1:])]
+        specs[name] = ServiceSpec(
+            name=name,
+            command=tuple(interpolate(str(c), env) for c in cmd),
+            environment=environment,
+            depends_on=tuple(deps if isinstance(deps, list) else deps.keys()),
+            healthcheck=tuple(interpolate(str(t), env) for t in test),
+            interval_s=_duration(hc.get("interval"), 2.0),
+            retries=int(hc.get("retries", 30)),
+            start_period_s=_duration(hc.get("start_period"), 0.0),
+            image=str(svc.get("image", "")),
+        )
+    return specs
+
+
+def dependency_order(specs: Mapping[str, ServiceSpec]) -> list[str]:
+    """Topological order of the services (dependencies first); raises on a cycle or unknown name."""
+    order: list[str] = []
+    state: dict[str, int] = {}
+
+    def visit(name: str, chain: tuple[str, ...]) -> None:
+        if name not in specs:
+            raise ValueError(f"service {chain[-1]!r} depends on unknown service {name!r}")
+        if state.get(name) == 2:
+            return
+        if state.get(name) == 1:
+            raise ValueError(f"dependency cycle: {' -> '.join(chain + (name,))}")
+        state[name] = 1
+        for dep in specs[name].depends_on:
+            visit(dep, chain + (name,))
+        state[name] = 2
+        order.append(name)
+
+    for name in specs:
+        visit(name, (name,))
+    return order
+
+
+def localize(value: str, service_names: set[str] | Mapping[str, object]) -> str:
+    """Rewrite other services' host names to loopback for local processes (``vla_server:50051`` → 127.0.0.1)."""
+    for svc in service_names:
+        value = re.sub(rf"(?:(?<=//)|(?<=@)|^){re.escape(svc)}(?=:\d)", "127.0.0.1", value)
+    return value

@@ -1,0 +1,69 @@
+"""Static checks of docker-compose.yml (no Docker engine here) and of its link to `dexmode up`."""
+
+import shutil
+import subprocess
+
+import pytest
+
+from dexmode.compose import COMPOSE_FILE, dependency_order, interpolate, load_compose, localize
+
+
+def test_compose_parses_and_orders_dependencies():
+    specs = load_compose(env={})
+    order = dependency_order(specs)
+    assert order[0] == "redis" and order[-1] == "robot_gateway"
+    assert set(specs["robot_gateway"].depends_on) == {"redis", "vla_server", "copilot_server"}
+
+
+def test_every_service_has_a_command_and_a_healthcheck():
+    for name, spec in load_compose(env={}).items():
+        assert spec.command, name
+        assert spec.healthcheck, f"{name} has no healthcheck"
+
+
+def test_gateway_dials_servers_with_dns_round_robin_targets():
+    cmd = load_compose(env={})["robot_gateway"].command
+    assert cmd[cmd.index("--vla-target") + 1] == "dns:///vla_server:50051"
+    assert cmd[cmd.index("--copilot-target") + 1] == "dns:///copilot_server:50061"
+
+
+def test_vla_server_reserves_a_gpu_and_scales():
+    import yaml
+
+    doc = yaml.safe_load(COMPOSE_FILE.read_text())
+    vla = doc["services"]["vla_server"]
+    assert vla["deploy"]["resources"]["reservations"]["devices"][0]["capabilities"] == ["gpu"]
+    # --scale needs no fixed host port and no container_name.
+    assert "ports" not in vla and "container_name" not in vla
+
+
+def test_every_service_command_is_a_dexmode_command_that_exists():
+    from typer.main import get_command
+
+    from dexmode.cli import app
+
+    root = get_command(app)
+    for name, spec in load_compose(env={}).items():
+        if spec.is_redis:
+            continue
+        assert spec.command[0] == "dexmode", name
+        group = root
+        for word in spec.command[1:]:
+            if word.startswith("-"):
+                break
+            group = group.commands[word]  # type: ignore[attr-defined]
+        assert "[unavailable]" not in (group.help or ""), f"{name}: {' '.join(spec.command)} is not built"
+
+
+def test_interpolation_and_localisation():
+    assert interpolate("${A:-x}-${B}", {"B": "b"}) == "x-b"
+    names = {"redis", "vla_server"}
+    assert localize("redis://redis:6379/0", names) == "redis://127.0.0.1:6379/0"
+    assert localize("dns:///vla_server:50051", names) == "dns:///127.0.0.1:50051"
+    assert localize("vla_server:50051", names) == "127.0.0.1:50051"
+    assert localize("redis-cli", names) == "redis-cli"
+
+
+@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose (Debian package) not installed")
+def test_docker_compose_config_validates():
+    subprocess.run(["docker-compose", "-f", str(COMPOSE_FILE), "config", "-q"], check=True)
