@@ -5,7 +5,7 @@ STAMP := $(VENV)/.installed-stamp
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install proto proto-check lint test test-slow demo up bench clean
+.PHONY: install tools proto lint test test-slow demo up clean
 
 install: $(STAMP)
 
@@ -25,8 +25,14 @@ lint: install
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy services/common
 
+# docker-compose (Debian's package) validates the compose file offline; best effort, the test skips without it.
+tools:
+	@command -v docker-compose >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
+	  { apt-get install -y -qq docker-compose >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq docker-compose; } >/dev/null 2>&1; }; } || \
+	  echo "note: docker-compose unavailable; the compose file is checked structurally only"
+
 # pytest exits 5 when it collects nothing; that is not a failure of the suite.
-test: install lint
+test: install tools lint
 	@rc=0; $(PY) -m pytest $(PYTEST_ARGS) || rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 0; fi; exit $$rc
 

@@ -1,7 +1,6 @@
 # DexMoDE deployment: the single source of truth for what runs (DESIGN §9).
 # `docker compose up` runs it in containers; `dexmode up` runs the same commands as local processes
 # (other services' host names resolve to 127.0.0.1 there, and `redis` is embedded when REDIS_URL is unset).
-name: dexmode
 
 x-common-env: &common-env
   REDIS_URL: ${REDIS_URL:-redis://redis:6379/0}

@@ -67,3 +67,16 @@ def test_interpolation_and_localisation():
 @pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose (Debian package) not installed")
 def test_docker_compose_config_validates():
     subprocess.run(["docker-compose", "-f", str(COMPOSE_FILE), "config", "-q"], check=True)
+
+
+def test_every_built_service_has_its_dockerfile():
+    import yaml
+
+    doc = yaml.safe_load(COMPOSE_FILE.read_text())
+    for name, svc in doc["services"].items():
+        if "build" in svc:
+            dockerfile = COMPOSE_FILE.parent / svc["build"]["dockerfile"]
+            text = dockerfile.read_text()
+            assert "HEALTHCHECK" in text and "dexmode" in text, name
+    assert "cuda" in (COMPOSE_FILE.parent / "docker/vla_server.Dockerfile").read_text().lower()
+    assert "torch" not in (COMPOSE_FILE.parent / "docker/robot_gateway.Dockerfile").read_text()
