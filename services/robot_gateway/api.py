@@ -1,0 +1,129 @@
+"""REST adapter of DESIGN §4 (FastAPI): validate, convert, call the core, map errors to RFC 7807 bodies.
+
+No logic lives here; every route is one call into :class:`GatewayCore`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel, ConfigDict, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from services.common.errors import ConflictError, DexmodeError, NotFoundError, UnavailableError, ValidationError
+from services.robot_gateway.config import EpisodeSpec
+from services.robot_gateway.core import GatewayCore
+from services.robot_gateway.metrics import render_metrics
+
+PROBLEM = "application/problem+json"
+_STATUS = {ValidationError: 422, NotFoundError: 404, ConflictError: 409, UnavailableError: 503}
+
+
+class PolicyOptions(BaseModel):
+    """Per-episode policy options; unset fields take the task's defaults."""
+
+    model_config = ConfigDict(extra="forbid")
+    copilot_hand: Literal["left", "right"] | None = None
+    skill: Literal["hold", "rotate"] | None = None
+    axis: str | None = Field(None, pattern=r"^[xyz][+-]$")
+    chunk_threshold: int = Field(25, ge=1, le=10_000)
+    temporal_ensemble: bool = False
+    num_steps: int = Field(0, ge=0, le=100)
+
+
+class EpisodeCreate(BaseModel):
+    """Body of ``POST /v1/episodes``."""
+
+    model_config = ConfigDict(extra="forbid")
+    task: str = Field(..., min_length=1, max_length=200)
+    instruction: str = Field("", max_length=2000)
+    mode: Literal["autonomous", "teleop", "shared"] = "autonomous"
+    seed: int = Field(0, ge=0, le=2**63 - 1)
+    max_steps: int = Field(500, ge=1, le=10_000_000)
+    policy: PolicyOptions = Field(default_factory=PolicyOptions)
+
+    def to_spec(self) -> EpisodeSpec:
+        return EpisodeSpec(task=self.task, instruction=self.instruction, mode=self.mode, seed=self.seed,
+                           max_steps=self.max_steps, **self.policy.model_dump())  # fmt: skip
+
+
+class EstopBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    reason: str = Field("", max_length=500)
+
+
+def problem(status: int, title: str, detail: str, **extra: Any) -> JSONResponse:
+    """An RFC 7807 problem body."""
+    body = {"type": f"https://dexmode.dev/problems/{status}", "title": title, "status": status, "detail": detail}
+    return JSONResponse({**body, **extra}, status_code=status, media_type=PROBLEM)
+
+
+def _install_errors(app: FastAPI) -> None:
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = [
+            {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()
+        ]
+        detail = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in errors)
+        return problem(422, "Invalid request", detail, errors=errors)
+
+    @app.exception_handler(DexmodeError)
+    async def _domain(_: Request, exc: DexmodeError) -> JSONResponse:
+        status = next((s for t, s in _STATUS.items() if isinstance(exc, t)), 400)
+        return problem(status, type(exc).__name__, str(exc))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return problem(exc.status_code, "HTTP error", str(exc.detail))
+
+
+def create_app(core: GatewayCore) -> FastAPI:
+    """The REST app over ``core``."""
+    app = FastAPI(title="DexMoDE robot gateway", version="1", description="Episode control (DESIGN §4).")
+    _install_errors(app)
+
+    @app.post("/v1/episodes", status_code=201)
+    def create_episode(body: EpisodeCreate) -> dict[str, Any]:
+        return core.create_episode(body.to_spec())
+
+    @app.get("/v1/episodes")
+    def list_episodes() -> dict[str, Any]:
+        return {"episodes": core.list_episodes()}
+
+    @app.get("/v1/episodes/{episode_id}")
+    def get_episode(episode_id: str) -> dict[str, Any]:
+        return core.get_episode(episode_id)
+
+    @app.post("/v1/episodes/{episode_id}/stop")
+    def stop_episode(episode_id: str) -> dict[str, Any]:
+        return core.stop_episode(episode_id)
+
+    @app.post("/v1/estop")
+    def estop(body: EstopBody | None = None) -> dict[str, Any]:
+        return core.estop(body.reason if body else "")
+
+    @app.post("/v1/estop/reset")
+    def estop_reset() -> dict[str, Any]:
+        return core.reset_estop()
+
+    @app.get("/v1/robot/state")
+    def robot_state() -> dict[str, Any]:
+        return core.robot_state()
+
+    @app.get("/healthz")
+    def healthz() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @app.get("/readyz", response_model=None)
+    def readyz() -> dict[str, str] | JSONResponse:
+        ok, why = core.ready()
+        return {"status": "ready"} if ok else problem(503, "Not ready", why)
+
+    @app.get("/metrics")
+    def metrics() -> Response:
+        return Response(render_metrics(core), media_type="text/plain; version=0.0.4")
+
+    return app

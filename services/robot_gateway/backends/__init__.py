@@ -1,0 +1,14 @@
+"""Robot backends behind one interface, registered by name: ``mujoco``, ``hardware``, ``null``."""
+
+from services.robot_gateway.backends.base import ClockSpec, JointLimits, RobotBackend, RobotState
+from services.robot_gateway.backends.registry import backend_names, make_backend, register_backend
+
+__all__ = [
+    "ClockSpec",
+    "JointLimits",
+    "RobotBackend",
+    "RobotState",
+    "backend_names",
+    "make_backend",
+    "register_backend",
+]

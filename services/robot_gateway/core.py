@@ -1,0 +1,177 @@
+"""The one gateway core (STYLE §7): REST routes and the gRPC servicer are thin adapters over it.
+
+It owns the backend connection, the episode lifecycle (one active episode per robot), the e-stop,
+the teleop inbox and the feedback hub.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from collections import OrderedDict
+from collections.abc import Callable
+from typing import Any
+
+from services.common.errors import ConflictError, NotFoundError
+from services.robot_gateway.backends.base import RobotBackend
+from services.robot_gateway.config import EpisodeSpec, GatewayConfig
+from services.robot_gateway.loop import ControlLoop, LoopDeps, OpenCopilot
+from services.robot_gateway.scheduler import InferFn
+from services.robot_gateway.sinks import EpisodeSink, MemorySink, TeeSink
+from services.robot_gateway.teleop import FeedbackHub, Pedals, TeleopInbox
+
+SinkFactory = Callable[[str, EpisodeSpec], EpisodeSink]
+"""(episode id, spec) -> the episode log sink for it."""
+
+
+class GatewayCore:
+    """Episode lifecycle, e-stop and robot state for one robot.
+
+    Args:
+        cfg: gateway configuration.
+        backend: the robot (connected by :meth:`start`).
+        sink_factory: builds the episode log sink of each episode (None: memory only).
+        infer: VLA chunk source (None: VLA-driven episodes hold).
+        open_copilot: copilot stream opener (None: copilot hands hold).
+        copilot_hz: copilot observation rate (from the server's ListSkills when known).
+    """
+
+    def __init__(
+        self,
+        cfg: GatewayConfig,
+        backend: RobotBackend,
+        sink_factory: SinkFactory | None = None,
+        infer: InferFn | None = None,
+        open_copilot: OpenCopilot | None = None,
+        copilot_hz: float | None = None,
+        keep_episodes: int = 100,
+    ) -> None:
+        self.cfg, self.backend = cfg, backend
+        self._sink_factory, self._infer, self._open_copilot = sink_factory, infer, open_copilot
+        self.copilot_hz = copilot_hz or cfg.copilot_hz
+        self.teleop, self.feedback = TeleopInbox(), FeedbackHub()
+        self.estop_event = threading.Event()
+        self.backend_lock = threading.Lock()
+        self._lock = threading.Lock()
+        self._episodes: OrderedDict[str, ControlLoop] = OrderedDict()
+        self._views: dict[str, MemorySink] = {}
+        self._keep = keep_episodes
+        self.started_at = time.time()
+
+    def start(self) -> None:
+        with self.backend_lock:
+            self.backend.connect()
+
+    def shutdown(self, timeout: float = 5.0) -> None:
+        """Stop the active episode and disconnect the backend."""
+        loop = self.active()
+        if loop is not None:
+            loop.stop("shutdown")
+            loop.join(timeout)
+        with self.backend_lock:
+            self.backend.disconnect()
+
+    # --- episodes -------------------------------------------------------------------------------
+
+    def active(self) -> ControlLoop | None:
+        with self._lock:
+            return next((e for e in reversed(self._episodes.values()) if e.active), None)
+
+    def create_episode(self, spec: EpisodeSpec) -> dict[str, Any]:
+        """Start an episode; ConflictError when one is active or the e-stop is engaged."""
+        with self._lock:
+            running = next((e for e in self._episodes.values() if e.active), None)
+            if running is not None:
+                raise ConflictError(f"episode {running.id} is still active on {self.cfg.robot_id}; stop it first")
+            if self.estop_event.is_set():
+                raise ConflictError("e-stop is engaged; POST /v1/estop/reset first")
+            if not self.backend.connected:
+                raise ConflictError("the robot backend is not connected")
+            eid = time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:8]
+            view = MemorySink(keep=200)
+            sink: EpisodeSink = view
+            if self._sink_factory is not None:
+                sink = TeeSink(self._sink_factory(eid, spec), view)
+            self.teleop.clear()
+            deps = LoopDeps(
+                self.backend, sink, self._infer, self._open_copilot, self.teleop, self.feedback,
+                self.estop_event, self.backend_lock, self.copilot_hz,
+            )  # fmt: skip
+            loop = ControlLoop(eid, spec, self.cfg, deps)
+            self._episodes[eid], self._views[eid] = loop, view
+            while len(self._episodes) > self._keep:
+                old, _ = self._episodes.popitem(last=False)
+                self._views.pop(old, None)
+            loop.start()
+        return loop.snapshot()
+
+    def _get(self, eid: str) -> ControlLoop:
+        with self._lock:
+            if eid not in self._episodes:
+                raise NotFoundError(f"no episode {eid!r} on {self.cfg.robot_id}")
+            return self._episodes[eid]
+
+    def get_episode(self, eid: str, events: int = 50) -> dict[str, Any]:
+        """Status, step and metrics of one episode, with its latest events."""
+        snap = self._get(eid).snapshot()
+        view = self._views.get(eid)
+        if view is not None:
+            snap["events"] = [{"kind": k, "step": s, **f} for k, s, f in view.events[-events:] if k != "start"]
+        return snap
+
+    def list_episodes(self) -> list[dict[str, Any]]:
+        with self._lock:
+            loops = list(self._episodes.values())
+        return [
+            {"id": e.id, "status": e.status, "step": e.step, "task": e.spec.task, "mode": e.spec.mode} for e in loops
+        ]
+
+    def stop_episode(self, eid: str, timeout: float = 5.0) -> dict[str, Any]:
+        """Stop an episode (idempotent) and wait for its last tick to be logged."""
+        loop = self._get(eid)
+        loop.stop("stopped")
+        loop.join(timeout)
+        return loop.snapshot()
+
+    # --- e-stop, teleop, state -----------------------------------------------------------------
+
+    def estop(self, reason: str = "") -> dict[str, Any]:
+        """Hold the robot and refuse motion until :meth:`reset_estop`."""
+        self.estop_event.set()
+        loop = self.active()
+        if loop is not None:
+            loop.emit("estop", reason=reason)
+        return {"estop": True}
+
+    def reset_estop(self) -> dict[str, Any]:
+        was = self.estop_event.is_set()
+        self.estop_event.clear()
+        loop = self.active()
+        if loop is not None and was:
+            loop.emit("estop_reset")
+        return {"estop": False}
+
+    def teleop_command(self, seq: int, arm: Any, hand: Any, body: Any, pedals: Pedals | None) -> None:
+        """Merge one operator command; it only moves the robot in a teleop or shared episode."""
+        self.teleop.update(seq, arm, hand, body, pedals)
+
+    def robot_state(self) -> dict[str, Any]:
+        """The newest state: from the running loop, else read from the backend."""
+        loop = self.active()
+        st = getattr(loop, "_last_state", None) if loop is not None else None
+        if st is None:
+            with self.backend_lock:
+                st = self.backend.read_state() if self.backend.connected else None
+        out: dict[str, Any] = {"robot_id": self.cfg.robot_id, "estop": self.estop_event.is_set(), **self.backend.info()}
+        out["episode"] = loop.id if loop is not None else None
+        out["connected"] = self.backend.connected
+        if st is not None:
+            out.update(time=st.time, qpos=st.qpos.tolist(), qvel=st.qvel.tolist(), force=st.force.tolist(),
+                       tactile=st.tactile.tolist())  # fmt: skip
+        return out
+
+    def ready(self) -> tuple[bool, str]:
+        if not self.backend.connected:
+            return False, "backend not connected"
+        return True, "ok"

@@ -1,0 +1,292 @@
+"""The 50 Hz control loop of one episode (DESIGN §8).
+
+One tick, on the loop thread only:
+read backend -> place arrived chunks -> (maybe) build an observation for the next chunk ->
+decide hand sources -> compose -> safety -> send -> log -> pace.
+Inference and copilot streams run on their own threads; nothing here waits on the network
+(except lockstep, which waits on purpose and converts the wait into ticks).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services.common import embodiment as emb
+from services.common.types import HandObservation, Observation
+from services.robot_gateway import arbiter
+from services.robot_gateway.backends.base import RobotBackend, RobotState
+from services.robot_gateway.chunks import ChunkBuffer
+from services.robot_gateway.config import EpisodeSpec, GatewayConfig
+from services.robot_gateway.copilot_link import CopilotLink, StreamFn
+from services.robot_gateway.pacing import Pacer
+from services.robot_gateway.safety import SafetyLayer
+from services.robot_gateway.scheduler import ChunkScheduler, InferFn
+from services.robot_gateway.sinks import EpisodeSink, TickRecord
+from services.robot_gateway.stats import LoopStats
+from services.robot_gateway.teleop import Feedback, FeedbackHub, TeleopInbox
+
+log = logging.getLogger(__name__)
+_NAN64 = np.full(emb.ACTION_DIM, np.nan, dtype=np.float32)
+OpenCopilot = Callable[[str, str, str], StreamFn]
+"""(side, skill, axis) -> a function that opens a Control stream."""
+
+
+@dataclass
+class LoopDeps:
+    """What a loop needs from the gateway; the core builds one per episode."""
+
+    backend: RobotBackend
+    sink: EpisodeSink
+    infer: InferFn | None = None
+    open_copilot: OpenCopilot | None = None
+    teleop: TeleopInbox = field(default_factory=TeleopInbox)
+    feedback: FeedbackHub | None = None
+    estop: threading.Event = field(default_factory=threading.Event)
+    backend_lock: threading.Lock = field(default_factory=threading.Lock)
+    copilot_hz: float = 20.0
+
+
+class ControlLoop:
+    """Runs one episode on its own thread; :meth:`stop` ends it after the current tick."""
+
+    def __init__(self, episode_id: str, spec: EpisodeSpec, cfg: GatewayConfig, deps: LoopDeps) -> None:
+        self.id, self.spec, self.cfg, self.d = episode_id, spec, cfg, deps
+        self.safety = SafetyLayer(deps.backend.limits())
+        self.buffer = ChunkBuffer(ensemble=spec.temporal_ensemble)
+        clock = deps.backend.clock
+        self.dt = clock.dt
+        self.scheduler: ChunkScheduler | None = None
+        if spec.needs_vla and deps.infer is not None:
+            self.scheduler = ChunkScheduler(
+                deps.infer, spec.chunk_threshold, self.dt, lockstep=clock.mode == "lockstep",
+                fixed_latency_ticks=clock.lockstep_latency_ticks or cfg.lockstep_latency_ticks,
+            )  # fmt: skip
+        self.pacer = Pacer(self.dt, paced=clock.mode != "lockstep")
+        self.stats = LoopStats()
+        self.step = 0
+        self.status = "pending"
+        self.reason = ""
+        self._links: dict[str, CopilotLink] = {}
+        self._trig_on = False
+        self._had_vla = False
+        self._last_sent = np.zeros(emb.STATE_DIM, dtype=np.float32)
+        self._last_state: RobotState | None = None
+        self._stop = threading.Event()
+        self._image_every = max(1, round(clock.control_hz / cfg.image_hz)) if cfg.image_hz > 0 else 0
+        self._copilot_every = max(1, round(clock.control_hz / deps.copilot_hz))
+        self._thread = threading.Thread(target=self._run, name=f"loop-{episode_id}", daemon=True)
+
+    # --- lifecycle ------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self.status = "running"
+        self._thread.start()
+
+    def stop(self, reason: str = "stopped") -> None:
+        """Ask the loop to end after the current tick."""
+        if not self._stop.is_set():
+            self.reason = reason
+            self._stop.set()
+
+    def join(self, timeout: float | None = None) -> bool:
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    @property
+    def active(self) -> bool:
+        return self.status in ("pending", "running")
+
+    def emit(self, kind: str, **fields: Any) -> None:
+        """Log an event at the current step."""
+        self.stats.count_event(kind)
+        self.d.sink.event(kind, self.step, fields)
+
+    def _run(self) -> None:
+        try:
+            self._begin()
+            while not self._stop.is_set() and self.step < self.spec.max_steps:
+                self._tick()
+                late = self.pacer.wait()
+                if late:
+                    self._overrun(late)
+            if not self.reason:
+                self.reason = "completed" if self.step >= self.spec.max_steps else "stopped"
+            self.status = "completed" if self.reason == "completed" else "stopped"
+        except Exception as exc:
+            log.error("episode %s failed: %s", self.id, traceback.format_exc())
+            self.status, self.reason = "failed", f"{type(exc).__name__}: {exc}"
+            self.emit("fault", error=self.reason)
+        finally:
+            self._end()
+
+    def _begin(self) -> None:
+        with self.d.backend_lock:
+            state = self.d.backend.reset(self.spec.seed)
+        self._last_state = state
+        self._last_sent = self.safety.hold(state.qpos)
+        self.emit("start", spec=self.spec.to_dict(), backend=self.d.backend.info(), dt=self.dt)
+        if self.scheduler is not None:
+            self.scheduler.start()
+        elif self.spec.needs_vla:
+            self.emit("vla_lost", error="no VLA client configured")
+        self.pacer.start()
+
+    def _end(self) -> None:
+        for side in list(self._links):
+            self._release(side)
+        if self.scheduler is not None:
+            self.scheduler.stop(timeout=0.5)
+        self.emit("stop", status=self.status, reason=self.reason, steps=self.step, summary=self.stats.summary())
+        self.d.sink.close()
+
+    def _overrun(self, late_s: float) -> None:
+        self.stats.overruns += 1
+        if self.stats.should_log_overrun():
+            self.emit("overrun", late_ms=round(late_s * 1e3, 3), total=self.stats.overruns)
+
+    # --- one tick -------------------------------------------------------------------------------
+
+    def _tick(self) -> None:
+        t0 = time.perf_counter()
+        backend, step = self.d.backend, self.step
+        with self.d.backend_lock:
+            state = backend.read_state()
+            images = self._maybe_request(state, step)
+            vla = self._vla_action(step)
+            composed, trigger = self._decide(state, vla, step)
+            if self.d.estop.is_set():
+                sent, flag = self.safety.hold(self._last_sent), "held"
+                composed = arbiter.Composed(sent, ("hold", "hold"), "hold")
+            else:
+                sent, rep = self.safety.apply(composed.target, self._last_sent)
+                flag = "held" if rep.held else ("clipped" if rep.clipped_position or rep.clipped_delta else "ok")
+                if rep.held:
+                    self.emit("safety_hold", reason=rep.reason)
+            sent = np.asarray(backend.send_command(sent), dtype=np.float32)
+            if self._image_every and step % self._image_every == 0:
+                images = self._log_images(state, step, images)
+        self._last_sent, self._last_state = sent, state
+        self._log_tick(state, sent, vla, composed, trigger, flag)
+        self.stats.tick(composed.hand_sources, bool(self._links), time.perf_counter() - t0)
+        self.step += 1
+
+    def _maybe_request(self, state: RobotState, step: int) -> dict[str, np.ndarray]:
+        """Submit an observation when the scheduler wants one; return any frames rendered."""
+        sch = self.scheduler
+        if sch is None:
+            return {}
+        for kind, fields in sch.poll(step, self.buffer):
+            self.emit(kind, **fields)
+        if not sch.wants_observation(step, self.buffer):
+            return {}
+        images = dict(self.d.backend.render(emb.VLA_CAMERAS, emb.IMAGE_HEIGHT, emb.IMAGE_WIDTH))
+        obs = Observation(images, self.spec.instruction, state.qpos, state.force, state.tactile, step, state.time)
+        sch.submit(obs, step)
+        if sch.lockstep:  # lockstep: wait for the answer now, it is placed `latency` ticks ahead
+            for kind, fields in sch.poll(step, self.buffer):
+                self.emit(kind, **fields)
+        return images
+
+    def _vla_action(self, step: int) -> np.ndarray | None:
+        if self.scheduler is None:
+            return None
+        vla = self.buffer.action_for(step) if self.scheduler.alive else None
+        if (vla is not None) != self._had_vla:
+            self._had_vla = vla is not None
+            self.emit("chunk_resumed" if self._had_vla else "chunk_missing")
+        return vla
+
+    def _decide(self, state: RobotState, vla: np.ndarray | None, step: int) -> tuple[arbiter.Composed, float]:
+        mode = self.spec.mode
+        trigger = float(vla[emb.TRIGGER]) if vla is not None else float("nan")
+        self._trig_on = arbiter.trigger_on(None if vla is None else trigger, self._trig_on)
+        teleop, pedals = (None, None) if mode == "autonomous" else self.d.teleop.fresh(self.cfg.teleop_timeout_s)
+        pressed = pedals.pressed() if pedals else {}
+        engaged = arbiter.engaged_hands(mode, self._trig_on, self.spec.copilot_hand, pressed)
+        self._sync_links(engaged, pedals, trigger)
+        targets = {}
+        for side in engaged:
+            link = self._links.get(side)
+            if link is not None and (step % self._copilot_every == 0 or link.commands == 0):
+                link.push(self._hand_obs(side, state, step))
+            for kind, fields in _drain(link):
+                self.emit(kind, **fields)
+            targets[side] = link.target() if link is not None else None
+        return arbiter.compose(mode, self._last_sent, vla, teleop, targets), trigger
+
+    def _sync_links(self, engaged: set[str], pedals: Any, trigger: float) -> None:
+        for side in list(self._links):
+            if side not in engaged:
+                self._release(side)
+        for side in engaged - set(self._links):
+            by_pedal = pedals is not None and pedals.pressed().get(side, False)
+            skill = pedals.skill if by_pedal else self.spec.skill
+            axis = pedals.axis if by_pedal else self.spec.axis
+            if self.d.open_copilot is None:
+                continue
+            link = CopilotLink(side, self.d.open_copilot(side, skill, axis), skill, axis, self.cfg.copilot_stale_s)
+            link.start()
+            self._links[side] = link
+            self.emit("copilot_engage", side=side, skill=skill, axis=axis, by="pedal" if by_pedal else "trigger",
+                      trigger=None if np.isnan(trigger) else trigger)  # fmt: skip
+
+    def _release(self, side: str) -> None:
+        link = self._links.pop(side)
+        link.close(timeout=0.0)  # the thread ends on its own; never wait on the network here
+        for kind, fields in _drain(link):
+            self.emit(kind, **fields)
+        self.emit("copilot_release", side=side, commands=link.commands)
+
+    def _hand_obs(self, side: str, state: RobotState, step: int) -> HandObservation:
+        sl = emb.hand_slice(side)
+        link = self._links[side]
+        return HandObservation(
+            side, state.qpos[sl], self._last_sent[sl], state.tactile[emb.tactile_slice(side)],  # type: ignore[arg-type]
+            link.skill, link.axis, step, state.time,
+        )  # fmt: skip
+
+    def _log_images(self, state: RobotState, step: int, have: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        size = self.cfg.log_image_size
+        missing = [c for c in self.cfg.log_cameras if not (c in have and have[c].shape[0] == size)]
+        frames = dict(have)
+        if missing:
+            frames.update(self.d.backend.render(missing, size, size))
+        for cam in self.cfg.log_cameras:
+            self.d.sink.image(step, cam, frames[cam], state.time)
+        return frames
+
+    def _log_tick(self, state: RobotState, sent: np.ndarray, vla: np.ndarray | None, composed: arbiter.Composed,
+                  trigger: float, flag: str) -> None:  # fmt: skip
+        command = np.empty(emb.ACTION_DIM, dtype=np.float32)
+        command[: emb.STATE_DIM] = sent
+        command[emb.TRIGGER] = 1.0 if self._trig_on else 0.0
+        rec = TickRecord(
+            self.step, state.time, time.time(), state.qpos, state.qvel, state.force, state.tactile, command,
+            _NAN64 if vla is None else vla, composed.hand_sources, composed.arm_source, trigger, flag,
+        )  # fmt: skip
+        self.d.sink.frame(rec)
+        if self.d.feedback is not None:
+            self.d.feedback.publish(Feedback(
+                self.step, state.time, state.qpos, state.force, state.tactile, composed.hand_sources,
+                self.d.teleop.seq, self.d.estop.is_set(),
+            ))  # fmt: skip
+
+    def snapshot(self) -> dict[str, Any]:
+        """Status for ``GET /v1/episodes/{id}``."""
+        return {"id": self.id, "status": self.status, "reason": self.reason, "step": self.step,
+                "spec": self.spec.to_dict(), "metrics": self.stats.summary(self.scheduler)}  # fmt: skip
+
+
+def _drain(link: CopilotLink | None) -> list[tuple[str, dict[str, Any]]]:
+    out: list[tuple[str, dict[str, Any]]] = []
+    while link is not None and link.events:
+        out.append(link.events.popleft())
+    return out

@@ -1,0 +1,155 @@
+"""The chunk scheduler (DESIGN §8): inference on its own thread, never on the loop thread.
+
+The loop asks :meth:`ChunkScheduler.wants_observation` each tick; when the newest chunk holds
+fewer than ``threshold`` actions (and no request is in flight, and no retry back-off is running)
+it builds an observation and :meth:`submit`\\ s it. :meth:`poll` places arrived chunks on the tick
+line: in real time at the tick they are picked up, in lockstep at ``submit tick + latency ticks``.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from services.common.types import ActionChunk, Observation
+from services.robot_gateway.chunks import ChunkBuffer
+
+InferFn = Callable[[Observation], ActionChunk]
+"""Observation in, chunk out; raises on any failure (dead server, deadline, bad answer)."""
+
+
+@dataclass
+class _Result:
+    chunk: ActionChunk | None
+    submit_step: int
+    latency_s: float
+    error: str = ""
+
+
+@dataclass
+class SchedulerStats:
+    """Counters for metrics and the episode summary."""
+
+    requests: int = 0
+    chunks: int = 0
+    failures: int = 0
+    latencies_ms: deque[float] = field(default_factory=lambda: deque(maxlen=512))
+
+
+class ChunkScheduler:
+    """Requests chunks on a worker thread and hands them to the loop.
+
+    Args:
+        infer: the chunk source (a VLA client call).
+        threshold: request the next chunk when fewer actions than this remain.
+        dt: control period (s), to convert latency into ticks.
+        lockstep: block the loop on each request and place the chunk ``latency ticks`` later.
+        fixed_latency_ticks: in lockstep, use this latency instead of the measured one.
+        retry_s: back-off after a failed request, doubling up to ``max_retry_s``.
+    """
+
+    def __init__(
+        self,
+        infer: InferFn,
+        threshold: int,
+        dt: float,
+        lockstep: bool = False,
+        fixed_latency_ticks: int | None = None,
+        retry_s: float = 0.1,
+        max_retry_s: float = 1.0,
+        lockstep_timeout_s: float = 30.0,
+    ) -> None:
+        self._infer = infer
+        self.threshold, self.dt, self.lockstep = threshold, dt, lockstep
+        self.fixed_latency_ticks = fixed_latency_ticks
+        self._retry0, self._retry_max, self._lock_timeout = retry_s, max_retry_s, lockstep_timeout_s
+        self._retry = retry_s
+        self._next_try = 0.0
+        self._requests: queue.Queue[tuple[Observation, int] | None] = queue.Queue(maxsize=1)
+        self._results: queue.Queue[_Result] = queue.Queue()
+        self._in_flight = False
+        self.alive = True
+        """False after a failed request until the next success: the loop holds meanwhile."""
+        self.stats = SchedulerStats()
+        self._thread = threading.Thread(target=self._run, name="chunk-scheduler", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the worker; an in-flight request is abandoned after ``timeout``."""
+        self._requests.put(None)
+        self._thread.join(timeout)
+
+    def wants_observation(self, step: int, buffer: ChunkBuffer) -> bool:
+        """True when the loop should build an observation and submit it this tick."""
+        if self._in_flight or time.monotonic() < self._next_try:
+            return False
+        return buffer.remaining(step) < self.threshold
+
+    def submit(self, obs: Observation, step: int) -> None:
+        """Hand ``obs`` (taken at tick ``step``) to the worker; never blocks in real time."""
+        self._in_flight = True
+        self.stats.requests += 1
+        self._requests.put((obs, step))
+
+    def poll(self, step: int, buffer: ChunkBuffer) -> list[tuple[str, dict[str, Any]]]:
+        """Place arrived chunks into ``buffer``; return ``(kind, fields)`` events for the log."""
+        events: list[tuple[str, dict[str, Any]]] = []
+        block = self.lockstep and self._in_flight
+        while True:
+            try:
+                res = self._results.get(timeout=self._lock_timeout) if block else self._results.get_nowait()
+            except queue.Empty:
+                return events
+            block = False
+            self._in_flight = False
+            events.extend(self._place(res, step, buffer))
+
+    def _place(self, res: _Result, step: int, buffer: ChunkBuffer) -> list[tuple[str, dict[str, Any]]]:
+        ms = res.latency_s * 1e3
+        if res.chunk is None:
+            self.stats.failures += 1
+            self._next_try = time.monotonic() + self._retry
+            self._retry = min(self._retry * 2, self._retry_max)
+            events = [("vla_error", {"error": res.error, "latency_ms": ms})]
+            if self.alive:
+                self.alive = False
+                buffer.clear()  # never execute a plan from a server we just lost
+                events.append(("vla_lost", {"error": res.error}))
+            return events
+        self._retry, self._next_try = self._retry0, 0.0
+        arrival = step
+        if self.lockstep:
+            ticks = self.fixed_latency_ticks
+            if ticks is None:
+                ticks = math.ceil(res.latency_s / self.dt)
+            arrival = res.submit_step + max(1, ticks)
+        aligned = buffer.push(res.chunk, arrival, ms)
+        self.stats.chunks += 1
+        self.stats.latencies_ms.append(ms)
+        events = [("chunk", {"obs_step": aligned.start, "arrival": arrival, "latency_ms": round(ms, 3)})]
+        if not self.alive:
+            self.alive = True
+            events.append(("vla_restored", {"latency_ms": ms}))
+        return events
+
+    def _run(self) -> None:
+        while True:
+            item = self._requests.get()
+            if item is None:
+                return
+            obs, step = item
+            t0 = time.perf_counter()
+            try:
+                chunk: ActionChunk | None = self._infer(obs)
+                err = ""
+            except Exception as exc:  # any failure degrades to hold; the loop logs it
+                chunk, err = None, f"{type(exc).__name__}: {exc}"[:500]
+            self._results.put(_Result(chunk, step, time.perf_counter() - t0, err))
