@@ -1,0 +1,310 @@
+"""Typed client for ``dexmode.v1.VlaService``; needs no torch.
+
+    with VlaClient("dns:///vla_server:50051", timeout=1.0) as vla:
+        chunk = vla.infer(observation, seed=7)      # ActionChunk, actions [50, 64] float32
+
+``dns:///host:port`` resolves every replica behind one name and spreads calls round-robin;
+a call answered UNAVAILABLE is retried with exponential backoff inside its deadline. Other
+failures surface as ``grpc.RpcError`` with the server's status code and message.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import random
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import grpc
+
+from services.common.proto_gen.dexmode.v1 import vla_pb2, vla_pb2_grpc
+from services.common.types import ActionChunk, Observation
+
+TOKEN_ENV = "DEXMODE_VLA_TOKEN"
+"""Environment variable holding the bearer token, read by both the server and (by default) the client."""
+SERVICE = "dexmode.v1.VlaService"
+DEFAULT_MAX_MESSAGE_BYTES = 64 << 20
+
+
+def normalize_target(target: str) -> str:
+    """``host:port`` → ``dns:///host:port``; targets that already name a resolver are kept."""
+    return target if "://" in target or target.startswith(("unix:", "ipv4:", "ipv6:", "dns:")) else f"dns:///{target}"
+
+
+def channel_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple[str, Any]]:
+    """Channel options: round-robin across every resolved address, message limits, keepalive."""
+    service_config: dict[str, Any] = {"loadBalancingConfig": [{"round_robin": {}}]}
+    return [
+        ("grpc.service_config", json.dumps(service_config)),
+        ("grpc.max_receive_message_length", max_message_bytes),
+        ("grpc.max_send_message_length", max_message_bytes),
+        ("grpc.keepalive_time_ms", 30_000),
+        ("grpc.enable_retries", 1),
+    ]
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    """Retry UNAVAILABLE up to ``attempts`` times with jittered exponential backoff, within the call's deadline."""
+
+    attempts: int = 4
+    initial_backoff_s: float = 0.05
+    max_backoff_s: float = 1.0
+    multiplier: float = 2.0
+    retry_codes: tuple[grpc.StatusCode, ...] = (grpc.StatusCode.UNAVAILABLE,)
+
+    def backoff(self, attempt: int) -> float:
+        """Seconds to wait before retry number ``attempt`` (1-based), with full jitter."""
+        return random.uniform(0, min(self.max_backoff_s, self.initial_backoff_s * self.multiplier ** (attempt - 1)))
+
+
+@dataclass(frozen=True)
+class VlaMetadata:
+    """What a VLA server serves (``GetMetadata``)."""
+
+    action_names: tuple[str, ...]
+    state_names: tuple[str, ...]
+    horizon: int
+    cameras: tuple[str, ...]
+    image_height: int
+    image_width: int
+    checkpoint_id: str
+    preset: str
+    default_num_steps: int
+    max_prompt_tokens: int
+    control_hz: int
+    ablations: Mapping[str, bool] = field(default_factory=dict)
+
+    @classmethod
+    def from_proto(cls, msg: vla_pb2.GetMetadataResponse) -> VlaMetadata:
+        return cls(
+            action_names=tuple(msg.action_names),
+            state_names=tuple(msg.state_names),
+            horizon=int(msg.horizon),
+            cameras=tuple(msg.cameras),
+            image_height=int(msg.image_height),
+            image_width=int(msg.image_width),
+            checkpoint_id=msg.checkpoint_id,
+            preset=msg.preset,
+            default_num_steps=int(msg.default_num_steps),
+            max_prompt_tokens=int(msg.max_prompt_tokens),
+            control_hz=int(msg.control_hz),
+            ablations=dict(msg.ablations),
+        )
+
+    def to_proto(self) -> vla_pb2.GetMetadataResponse:
+        return vla_pb2.GetMetadataResponse(
+            action_names=list(self.action_names),
+            state_names=list(self.state_names),
+            horizon=self.horizon,
+            cameras=list(self.cameras),
+            image_height=self.image_height,
+            image_width=self.image_width,
+            checkpoint_id=self.checkpoint_id,
+            preset=self.preset,
+            ablations=dict(self.ablations),
+            default_num_steps=self.default_num_steps,
+            max_prompt_tokens=self.max_prompt_tokens,
+            control_hz=self.control_hz,
+        )
+
+
+def make_request(
+    obs: Observation, *, seed: int | None, num_steps: int, image_encoding: str, robot_id: str
+) -> vla_pb2.InferRequest:
+    """The ``InferRequest`` for one observation (``seed=None``: the server picks the noise)."""
+    return vla_pb2.InferRequest(
+        observation=obs.to_proto(image_encoding),
+        seed=seed or 0,
+        has_seed=seed is not None,
+        num_steps=num_steps,
+        robot_id=robot_id,
+    )
+
+
+class _Base:
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout: float,
+        token: str | None,
+        retry: RetryPolicy,
+        image_encoding: str,
+        robot_id: str,
+        max_message_bytes: int,
+    ) -> None:
+        self.target = normalize_target(target)
+        self.timeout = timeout
+        self.retry = retry
+        self.image_encoding = image_encoding
+        self.robot_id = robot_id
+        self._options = channel_options(max_message_bytes)
+        token = os.environ.get(TOKEN_ENV) if token is None else token
+        self._metadata: Sequence[tuple[str, str]] = (("authorization", f"Bearer {token}"),) if token else ()
+
+    def _request(self, obs: Observation, seed: int | None, num_steps: int) -> vla_pb2.InferRequest:
+        return make_request(
+            obs, seed=seed, num_steps=num_steps, image_encoding=self.image_encoding, robot_id=self.robot_id
+        )
+
+    def _should_retry(self, err: grpc.RpcError, attempt: int, deadline: float) -> float | None:
+        """Seconds to sleep before retrying, or None to give up."""
+        if err.code() not in self.retry.retry_codes or attempt >= self.retry.attempts:  # type: ignore[attr-defined]
+            return None
+        pause = self.retry.backoff(attempt)
+        return pause if time.monotonic() + pause < deadline else None
+
+
+class VlaClient(_Base):
+    """Blocking client: ``infer(Observation) -> ActionChunk``, ``metadata()``, ``close()``.
+
+    Args:
+        target: ``host:port`` or ``dns:///host:port`` (every resolved replica, round-robin).
+        timeout: default deadline of one call in seconds, retries included.
+        token: bearer token; None reads ``$DEXMODE_VLA_TOKEN``, "" sends none.
+        image_encoding: ``raw`` (RGB8) or ``jpeg`` on the wire.
+    """
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout: float = 2.0,
+        token: str | None = None,
+        retry: RetryPolicy | None = None,
+        image_encoding: str = "raw",
+        robot_id: str = "",
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ) -> None:
+        super().__init__(
+            target,
+            timeout=timeout,
+            token=token,
+            retry=retry or RetryPolicy(),
+            image_encoding=image_encoding,
+            robot_id=robot_id,
+            max_message_bytes=max_message_bytes,
+        )
+        self._channel = grpc.insecure_channel(self.target, options=self._options)
+        self._stub = vla_pb2_grpc.VlaServiceStub(self._channel)
+
+    def _call(self, method: Any, request: Any, timeout: float | None) -> Any:
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                return method(request, timeout=max(0.0, deadline - time.monotonic()), metadata=self._metadata)
+            except grpc.RpcError as err:
+                pause = self._should_retry(err, attempt, deadline)
+                if pause is None:
+                    raise
+                time.sleep(pause)
+
+    def infer_proto(self, request: vla_pb2.InferRequest, timeout: float | None = None) -> vla_pb2.InferResponse:
+        """One ``Infer`` with a prepared request (retries included)."""
+        return self._call(self._stub.Infer, request, timeout)
+
+    def infer(
+        self, obs: Observation, *, seed: int | None = None, num_steps: int = 0, timeout: float | None = None
+    ) -> ActionChunk:
+        """The action chunk for ``obs``; the same ``seed`` gives the same chunk."""
+        return ActionChunk.from_proto(self.infer_proto(self._request(obs, seed, num_steps), timeout))
+
+    def metadata(self, timeout: float | None = None) -> VlaMetadata:
+        return VlaMetadata.from_proto(self._call(self._stub.GetMetadata, vla_pb2.GetMetadataRequest(), timeout))
+
+    def wait_ready(self, timeout: float = 10.0) -> None:
+        """Block until the channel connects (not the same as SERVING: check health for that)."""
+        grpc.channel_ready_future(self._channel).result(timeout=timeout)
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def __enter__(self) -> VlaClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class AsyncVlaClient(_Base):
+    """``asyncio`` twin of :class:`VlaClient` (for the gateways' event loops)."""
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout: float = 2.0,
+        token: str | None = None,
+        retry: RetryPolicy | None = None,
+        image_encoding: str = "raw",
+        robot_id: str = "",
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ) -> None:
+        super().__init__(
+            target,
+            timeout=timeout,
+            token=token,
+            retry=retry or RetryPolicy(),
+            image_encoding=image_encoding,
+            robot_id=robot_id,
+            max_message_bytes=max_message_bytes,
+        )
+        self._channel = grpc.aio.insecure_channel(self.target, options=self._options)
+        self._stub = vla_pb2_grpc.VlaServiceStub(self._channel)
+
+    async def _call(self, method: Any, request: Any, timeout: float | None) -> Any:
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                return await method(request, timeout=max(0.0, deadline - time.monotonic()), metadata=self._metadata)
+            except grpc.RpcError as err:
+                pause = self._should_retry(err, attempt, deadline)
+                if pause is None:
+                    raise
+                await asyncio.sleep(pause)
+
+    async def infer_proto(self, request: vla_pb2.InferRequest, timeout: float | None = None) -> vla_pb2.InferResponse:
+        return await self._call(self._stub.Infer, request, timeout)
+
+    async def infer(
+        self, obs: Observation, *, seed: int | None = None, num_steps: int = 0, timeout: float | None = None
+    ) -> ActionChunk:
+        return ActionChunk.from_proto(await self.infer_proto(self._request(obs, seed, num_steps), timeout))
+
+    async def metadata(self, timeout: float | None = None) -> VlaMetadata:
+        return VlaMetadata.from_proto(await self._call(self._stub.GetMetadata, vla_pb2.GetMetadataRequest(), timeout))
+
+    async def close(self) -> None:
+        await self._channel.close()
+
+    async def __aenter__(self) -> AsyncVlaClient:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+
+def synthetic_observation(seed: int = 0, prompt: str = "pick up the cube", image_size: int = 224) -> Observation:
+    """A valid observation with random frames and small joint values, for pings, warm-up and benchmarks."""
+    import numpy as np
+
+    from services.common import embodiment as emb
+
+    rng = np.random.default_rng(seed)
+    return Observation(
+        images={c: rng.integers(0, 256, (image_size, image_size, 3), dtype=np.uint8) for c in emb.VLA_CAMERAS},
+        prompt=prompt,
+        state=rng.uniform(-0.5, 0.5, emb.STATE_DIM).astype(np.float32),
+        force=rng.normal(0, 1, emb.FORCE_DIM).astype(np.float32),
+        tactile=rng.normal(0, 0.1, emb.TACTILE_DIM).astype(np.float32),
+        step=seed,
+    )

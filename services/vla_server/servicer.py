@@ -1,0 +1,60 @@
+"""The gRPC adapter of :class:`VlaEngine`: convert, call, convert back (STYLE §7).
+
+No logic lives here: domain errors raised on the way are mapped to status codes by the one
+interceptor in :mod:`services.common.grpc_server`.
+"""
+
+from __future__ import annotations
+
+import time
+
+import grpc
+
+from services.common.codec import encode_tensor
+from services.common.errors import ValidationError
+from services.common.proto_gen.dexmode.v1 import vla_pb2, vla_pb2_grpc
+from services.common.types import Observation
+from services.vla_server.engine import VlaEngine
+
+DEFAULT_MAX_REQUEST_BYTES = 8 << 20
+"""3 raw 224² frames are ~450 KiB; anything near this limit is a client bug, answered INVALID_ARGUMENT."""
+
+
+class VlaServicer(vla_pb2_grpc.VlaServiceServicer):
+    """``dexmode.v1.VlaService`` over one engine."""
+
+    def __init__(self, engine: VlaEngine, max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES) -> None:
+        self.engine = engine
+        self.max_request_bytes = max_request_bytes
+
+    async def Infer(self, request: vla_pb2.InferRequest, context: grpc.aio.ServicerContext) -> vla_pb2.InferResponse:
+        t0 = time.monotonic()
+        size = request.ByteSize()
+        if size > self.max_request_bytes:
+            raise ValidationError("request", f"message of {size} bytes exceeds the limit of {self.max_request_bytes}")
+        if not request.HasField("observation"):
+            raise ValidationError("observation", "missing")
+        obs = Observation.from_proto(request.observation)
+        remaining = context.time_remaining()
+        deadline = None if remaining is None else t0 + remaining
+        result = await self.engine.submit(
+            obs, seed=request.seed if request.has_seed else None, num_steps=request.num_steps, deadline=deadline
+        )
+        t = result.timing
+        return vla_pb2.InferResponse(
+            actions=encode_tensor(result.chunk.actions),
+            observation_step=result.chunk.step,
+            checkpoint_id=result.chunk.checkpoint_id,
+            timing=vla_pb2.ServerTiming(
+                queue_ms=t.queue_ms,
+                infer_ms=t.infer_ms,
+                total_ms=1e3 * (time.monotonic() - t0),
+                batch_size=t.batch_size,
+            ),
+            expert_counts=encode_tensor(result.chunk.expert_counts.astype("int64")),
+        )
+
+    async def GetMetadata(
+        self, request: vla_pb2.GetMetadataRequest, context: grpc.aio.ServicerContext
+    ) -> vla_pb2.GetMetadataResponse:
+        return self.engine.metadata().to_proto()
