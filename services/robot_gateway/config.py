@@ -112,6 +112,9 @@ class GatewayConfig:
         copilot_stale_s: a copilot target older than this is not used (hold).
         teleop_timeout_s: operator targets older than this are not used (hold).
         max_delta: per-tick joint delta limit (rad).
+        lockstep_latency_ticks: in lockstep, a fixed chunk latency (ticks) instead of the measured one.
+        driver_address / driver_spawn: hardware driver socket, and the robot of a spawned reference driver.
+        redis_url: episode log Redis (empty: ``REDIS_URL``, else an embedded server).
     """
 
     robot_id: str = "robot0"
@@ -131,6 +134,20 @@ class GatewayConfig:
     teleop_timeout_s: float = 0.25
     max_delta: float = 0.05
     lockstep_latency_ticks: int | None = None
+    driver_address: str = ""
+    driver_spawn: str = ""
+    redis_url: str = ""
+
+    def backend_kwargs(self) -> dict[str, Any]:
+        """Keyword options for the registered backend, from this config."""
+        opts: dict[str, Any] = {"control_hz": self.control_hz}
+        if self.backend == "mujoco":
+            opts.update(scene=self.scene, clock=self.clock, lockstep_latency_ticks=self.lockstep_latency_ticks)
+        elif self.backend == "hardware":
+            opts.update(address=self.driver_address, spawn=self.driver_spawn or None, scene=self.scene)
+        elif self.backend == "null":
+            opts.update(clock=self.clock, max_delta=self.max_delta)
+        return {**opts, **self.backend_options}
 
     @classmethod
     def from_env(cls, env: dict[str, str] | None = None, **overrides: Any) -> GatewayConfig:

@@ -21,6 +21,9 @@ from services.robot_gateway.scheduler import InferFn
 from services.robot_gateway.sinks import EpisodeSink, MemorySink, TeeSink
 from services.robot_gateway.teleop import FeedbackHub, Pedals, TeleopInbox
 
+MakeInfer = Callable[[EpisodeSpec], InferFn]
+"""Per episode, the VLA chunk source (seeded and configured from the episode)."""
+
 SinkFactory = Callable[[str, EpisodeSpec], EpisodeSink]
 """(episode id, spec) -> the episode log sink for it."""
 
@@ -32,7 +35,7 @@ class GatewayCore:
         cfg: gateway configuration.
         backend: the robot (connected by :meth:`start`).
         sink_factory: builds the episode log sink of each episode (None: memory only).
-        infer: VLA chunk source (None: VLA-driven episodes hold).
+        make_infer: per episode, the VLA chunk source (None: VLA-driven episodes hold).
         open_copilot: copilot stream opener (None: copilot hands hold).
         copilot_hz: copilot observation rate (from the server's ListSkills when known).
     """
@@ -42,13 +45,13 @@ class GatewayCore:
         cfg: GatewayConfig,
         backend: RobotBackend,
         sink_factory: SinkFactory | None = None,
-        infer: InferFn | None = None,
+        make_infer: MakeInfer | None = None,
         open_copilot: OpenCopilot | None = None,
         copilot_hz: float | None = None,
         keep_episodes: int = 100,
     ) -> None:
         self.cfg, self.backend = cfg, backend
-        self._sink_factory, self._infer, self._open_copilot = sink_factory, infer, open_copilot
+        self._sink_factory, self._make_infer, self._open_copilot = sink_factory, make_infer, open_copilot
         self.copilot_hz = copilot_hz or cfg.copilot_hz
         self.teleop, self.feedback = TeleopInbox(), FeedbackHub()
         self.estop_event = threading.Event()
@@ -78,6 +81,14 @@ class GatewayCore:
         with self._lock:
             return next((e for e in reversed(self._episodes.values()) if e.active), None)
 
+    def latest(self) -> ControlLoop | None:
+        """The active episode, else the most recent one."""
+        with self._lock:
+            return self.active_locked() or (next(reversed(self._episodes.values())) if self._episodes else None)
+
+    def active_locked(self) -> ControlLoop | None:
+        return next((e for e in reversed(self._episodes.values()) if e.active), None)
+
     def create_episode(self, spec: EpisodeSpec) -> dict[str, Any]:
         """Start an episode; ConflictError when one is active or the e-stop is engaged."""
         with self._lock:
@@ -94,8 +105,9 @@ class GatewayCore:
             if self._sink_factory is not None:
                 sink = TeeSink(self._sink_factory(eid, spec), view)
             self.teleop.clear()
+            infer = self._make_infer(spec) if self._make_infer is not None and spec.needs_vla else None
             deps = LoopDeps(
-                self.backend, sink, self._infer, self._open_copilot, self.teleop, self.feedback,
+                self.backend, sink, infer, self._open_copilot, self.teleop, self.feedback,
                 self.estop_event, self.backend_lock, self.copilot_hz,
             )  # fmt: skip
             loop = ControlLoop(eid, spec, self.cfg, deps)

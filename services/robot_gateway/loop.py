@@ -77,6 +77,7 @@ class ControlLoop:
         self._links: dict[str, CopilotLink] = {}
         self._trig_on = False
         self._had_vla = False
+        self._pedals: Any = None
         self._last_sent = np.zeros(emb.STATE_DIM, dtype=np.float32)
         self._last_state: RobotState | None = None
         self._stop = threading.Event()
@@ -206,10 +207,15 @@ class ControlLoop:
 
     def _decide(self, state: RobotState, vla: np.ndarray | None, step: int) -> tuple[arbiter.Composed, float]:
         mode = self.spec.mode
-        trigger = float(vla[emb.TRIGGER]) if vla is not None else float("nan")
-        self._trig_on = arbiter.trigger_on(None if vla is None else trigger, self._trig_on)
+        raw = float(vla[emb.TRIGGER]) if vla is not None else None
+        self._trig_on = arbiter.trigger_on(raw, self._trig_on)
+        # the trigger as the arbiter used it: c clipped to [0, 1], or the latched decision without a chunk
+        trigger = min(max(raw, 0.0), 1.0) if raw is not None else float(self._trig_on)
         teleop, pedals = (None, None) if mode == "autonomous" else self.d.teleop.fresh(self.cfg.teleop_timeout_s)
         pressed = pedals.pressed() if pedals else {}
+        if pedals is not None and pedals != self._pedals:
+            self._pedals = pedals
+            self.emit("pedal", left=pedals.left, right=pedals.right, skill=pedals.skill, axis=pedals.axis)
         engaged = arbiter.engaged_hands(mode, self._trig_on, self.spec.copilot_hand, pressed)
         self._sync_links(engaged, pedals, trigger)
         targets = {}
@@ -236,7 +242,7 @@ class ControlLoop:
             link.start()
             self._links[side] = link
             self.emit("copilot_engage", side=side, skill=skill, axis=axis, by="pedal" if by_pedal else "trigger",
-                      trigger=None if np.isnan(trigger) else trigger)  # fmt: skip
+                      trigger=trigger)  # fmt: skip
 
     def _release(self, side: str) -> None:
         link = self._links.pop(side)
@@ -267,7 +273,7 @@ class ControlLoop:
                   trigger: float, flag: str) -> None:  # fmt: skip
         command = np.empty(emb.ACTION_DIM, dtype=np.float32)
         command[: emb.STATE_DIM] = sent
-        command[emb.TRIGGER] = 1.0 if self._trig_on else 0.0
+        command[emb.TRIGGER] = trigger
         rec = TickRecord(
             self.step, state.time, time.time(), state.qpos, state.qvel, state.force, state.tactile, command,
             _NAN64 if vla is None else vla, composed.hand_sources, composed.arm_source, trigger, flag,

@@ -21,9 +21,9 @@ class GatewayCollector(Collector):
 
     def collect(self) -> Iterator[GaugeMetricFamily | CounterMetricFamily]:
         robot = self.core.cfg.robot_id
-        loop = self.core.active()
+        loop = self.core.latest()
         g = GaugeMetricFamily("dexmode_gateway_episode_active", "1 while an episode runs", labels=["robot"])
-        g.add_metric([robot], 1.0 if loop is not None else 0.0)
+        g.add_metric([robot], 1.0 if loop is not None and loop.active else 0.0)
         yield g
         g = GaugeMetricFamily("dexmode_gateway_estop", "1 while the e-stop is engaged", labels=["robot"])
         g.add_metric([robot], 1.0 if self.core.estop_event.is_set() else 0.0)
@@ -31,7 +31,7 @@ class GatewayCollector(Collector):
         if loop is None:
             return
         s = loop.stats.summary(loop.scheduler)
-        c = CounterMetricFamily("dexmode_gateway_ticks", "control ticks run in the active episode", labels=["robot"])
+        c = CounterMetricFamily("dexmode_gateway_ticks", "ticks of the current (or last) episode", labels=["robot"])
         c.add_metric([robot], s["ticks"])
         yield c
         c = CounterMetricFamily("dexmode_gateway_overruns", "ticks that missed their deadline", labels=["robot"])

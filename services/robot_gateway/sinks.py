@@ -23,11 +23,11 @@ class TickRecord:
         sim_time / wall_time: backend clock and Unix wall time (s).
         state / qvel: ``[63]`` measured at the start of the tick.
         force / tactile: ``[14]`` / ``[60]`` measured.
-        command: ``[64]`` the command actually sent (``[63]`` joints + the trigger in effect).
+        command: ``[64]`` the command actually sent (``[63]`` joints + the trigger as used).
         vla_action: ``[64]`` this tick's VLA action (NaN when there was none).
         hand_sources: (left, right), each ``vla|copilot|teleop|hold``.
         arm_source: who commanded arms and body.
-        trigger: ``c`` from the VLA action (NaN when none).
+        trigger: ``c`` as the arbiter used it, in [0, 1] (without a chunk: the latched decision, 0 or 1).
         safety: ``held|clipped|ok``.
     """
 

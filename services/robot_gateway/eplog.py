@@ -1,0 +1,72 @@
+"""The production sink: ticks, events and camera frames into the episode log (DESIGN §5).
+
+Everything goes through ``EpisodeWriter``'s bounded queue, so the loop never waits on Redis.
+The loop's event kinds map onto the log's fixed vocabulary (``schema.EVENT_KINDS``); kinds the
+log does not name (server lost/restored, chunk starvation, overruns, safety holds) are written
+as ``fault`` with ``what`` = the loop's kind and ``recovered`` for the transitions back to normal.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+from services.common.episode_log.records import Event, Frame, ImageRecord
+from services.common.episode_log.schema import EVENT_KINDS
+from services.common.episode_log.writer import EpisodeWriter
+from services.robot_gateway.config import EpisodeSpec
+from services.robot_gateway.sinks import TickRecord
+
+log = logging.getLogger(__name__)
+_RENAMED = {"chunk": "chunk_received"}
+_RECOVERED = {"vla_restored", "chunk_resumed", "copilot_up"}
+
+
+def log_kind(kind: str, fields: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+    """Map a loop event onto the log's vocabulary."""
+    kind = _RENAMED.get(kind, kind)
+    if kind in EVENT_KINDS:
+        return kind, fields
+    return "fault", {"what": kind, "recovered": kind in _RECOVERED, **fields}
+
+
+class RedisSink:
+    """One episode's writer.
+
+    Args:
+        url: Redis URL.
+        episode_id: the gateway's episode id.
+        spec: the episode, written as start metadata.
+        robot_id: written as metadata.
+        jpeg_quality: camera frames' JPEG quality.
+    """
+
+    def __init__(self, url: str, episode_id: str, spec: EpisodeSpec, robot_id: str = "", jpeg_quality: int = 85):
+        extra = {"robot_id": robot_id, "max_steps": spec.max_steps, "copilot_hand": spec.copilot_hand or ""}
+        self.writer = EpisodeWriter(url, episode_id, task=spec.task, instruction=spec.instruction, mode=spec.mode,
+                                    seed=spec.seed, extra=extra)  # fmt: skip
+        self.quality = jpeg_quality
+        self._sim_time = 0.0
+
+    def frame(self, rec: TickRecord) -> None:
+        self._sim_time = rec.sim_time
+        self.writer.append_frame(Frame(
+            rec.step, rec.state, rec.command, rec.force, rec.tactile, rec.vla_action, rec.hand_sources,  # type: ignore[arg-type]
+            rec.trigger, rec.sim_time, rec.wall_time,
+        ))  # fmt: skip
+
+    def event(self, kind: str, step: int, fields: dict[str, Any]) -> None:
+        kind, payload = log_kind(kind, fields)
+        self.writer.append_event(Event(kind, step, payload, time.time(), self._sim_time))
+
+    def image(self, step: int, camera: str, rgb: np.ndarray, sim_time: float) -> None:
+        self.writer.append_image(ImageRecord.from_rgb(camera, step, rgb, self.quality, time.time()))
+
+    def close(self) -> None:
+        try:
+            self.writer.close(timeout=3.0)
+        except Exception as exc:  # records stay in the spill directory; a later writer replays them
+            log.warning("episode log close: %s", exc)

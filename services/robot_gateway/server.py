@@ -1,0 +1,80 @@
+"""Wire one gateway process: backend + core + REST (uvicorn) + Teleop gRPC, with a clean shutdown."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from services.robot_gateway.backends import make_backend
+from services.robot_gateway.config import EpisodeSpec, GatewayConfig
+from services.robot_gateway.core import GatewayCore
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Gateway:
+    """A built gateway: the core plus the resources that need closing."""
+
+    core: GatewayCore
+    closers: list[Callable[[], None]] = field(default_factory=list)
+
+    def close(self) -> None:
+        self.core.shutdown()
+        for close in reversed(self.closers):
+            try:
+                close()
+            except Exception as exc:  # shutting down: report and keep closing the rest
+                log.warning("close: %s", exc)
+
+
+def build_gateway(cfg: GatewayConfig, *, vla: bool = True, copilot: bool = True, log_to_redis: bool = True) -> Gateway:
+    """Build the backend, the server clients and the episode-log sink from ``cfg``; connect the backend."""
+    from services.robot_gateway.clients import copilot_opener, vla_infer_factory
+
+    backend = make_backend(cfg.backend, **cfg.backend_kwargs())
+    closers: list[Callable[[], None]] = []
+    make_infer = open_copilot = copilot_hz = None
+    if vla and cfg.vla_target:
+        make_infer, close = vla_infer_factory(cfg)
+        closers.append(close)
+    if copilot and cfg.copilot_target:
+        open_copilot, copilot_hz, close = copilot_opener(cfg)
+        closers.append(close)
+    sink_factory = None
+    if log_to_redis:
+        from services.common.redis_conn import ensure_redis
+        from services.robot_gateway.eplog import RedisSink
+
+        url = cfg.redis_url or ensure_redis()
+
+        def sink_factory(eid: str, spec: EpisodeSpec) -> RedisSink:
+            return RedisSink(url, eid, spec, robot_id=cfg.robot_id)
+
+    core = GatewayCore(cfg, backend, sink_factory, make_infer, open_copilot, copilot_hz)
+    core.start()
+    return Gateway(core, closers)
+
+
+def serve(cfg: GatewayConfig, host: str, port: int, grpc_port: int, grace_s: float = 5.0) -> None:
+    """Serve REST on ``port`` and Teleop gRPC on ``grpc_port`` until SIGINT/SIGTERM."""
+    import uvicorn
+    from grpc_health.v1 import health_pb2
+
+    from services.robot_gateway.api import create_app
+    from services.robot_gateway.grpc_teleop import start_grpc
+
+    gw = build_gateway(cfg)
+    grpc_server, bound = start_grpc(gw.core, grpc_port, host)
+    log.info("robot gateway %s: REST :%d, gRPC :%d, backend %s", cfg.robot_id, port, bound, cfg.backend)
+    try:
+        uvicorn.run(create_app(gw.core), host=host, port=port, log_level="warning", access_log=False)
+    finally:  # uvicorn returns on SIGINT/SIGTERM: NOT_SERVING, stop the episode, then stop gRPC with grace
+        grpc_server.health.enter_graceful_shutdown()  # type: ignore[attr-defined]
+        for name in ("", "dexmode.v1.RobotGatewayService"):
+            grpc_server.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)  # type: ignore[attr-defined]
+        gw.close()
+        grpc_server.stop(grace_s).wait(grace_s + 1)
+        log.info("robot gateway stopped at %s", time.strftime("%H:%M:%S"))
