@@ -192,6 +192,8 @@ class VlaEngine:
     async def start(self) -> None:
         """Warm up (if configured), then start the batch loop; ``ready`` turns True."""
         if self._loop_task is not None:
+            if self._loop_task.get_loop() is not asyncio.get_running_loop():
+                raise RuntimeError("this engine already runs on another event loop; use one engine per server")
             return
         if self.config.warmup:
             t0 = time.perf_counter()

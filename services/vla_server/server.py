@@ -11,7 +11,7 @@ import asyncio
 import concurrent.futures
 import logging
 import threading
-from collections.abc import Coroutine
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -67,11 +67,15 @@ class VlaServer:
         config: what to serve and where.
         engine: an engine already built (tests, benchmarks); None loads one from ``config`` after
             the port is open, so probes see NOT_SERVING while the model loads.
+        loader: how to build the engine when none is given (default: :meth:`VlaEngine.load` from ``config``).
     """
 
-    def __init__(self, config: VlaServerConfig, engine: VlaEngine | None = None) -> None:
+    def __init__(
+        self, config: VlaServerConfig, engine: VlaEngine | None = None, loader: Callable[[], VlaEngine] | None = None
+    ) -> None:
         self.config = config
         self.engine = engine
+        self._loader = loader or self._load
         self.grpc: GrpcServer | None = None  # built in start(): grpc.aio binds to the running loop
         self.servicer = VlaServicer(_NotLoaded(), max_request_bytes=config.max_request_bytes)  # type: ignore[arg-type]
         self.openpi: OpenpiServer | None = None
@@ -96,10 +100,7 @@ class VlaServer:
         vla_pb2_grpc.add_VlaServiceServicer_to_server(self.servicer, self.grpc.server)
         self.port = await self.grpc.start([SERVICE_NAME])
         if self.engine is None:
-            self.engine = await asyncio.get_running_loop().run_in_executor(
-                None,
-                lambda: VlaEngine.load(c.preset, c.checkpoint or None, device=c.device, dtype=c.dtype, config=c.engine),
-            )
+            self.engine = await asyncio.get_running_loop().run_in_executor(None, self._loader)
         await self.engine.start()
         self.servicer.engine = self.engine
         if self.config.openpi_port is not None:
@@ -124,6 +125,10 @@ class VlaServer:
             },
         )
         return self.port
+
+    def _load(self) -> VlaEngine:
+        c = self.config
+        return VlaEngine.load(c.preset, c.checkpoint or None, device=c.device, dtype=c.dtype, config=c.engine)
 
     async def stop(self, grace_s: float | None = None) -> None:
         """NOT_SERVING → drain → stop gRPC → close the websocket → stop the engine (idempotent)."""
@@ -173,6 +178,7 @@ class ServerThread:
         self.server = server
         self.loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self.loop.run_forever, name="vla-server-loop", daemon=True)
+        self._started: concurrent.futures.Future[int] | None = None
 
     @property
     def port(self) -> int:
@@ -185,9 +191,12 @@ class ServerThread:
     def submit(self, coro: Coroutine[Any, Any, T]) -> concurrent.futures.Future[T]:
         return asyncio.run_coroutine_threadsafe(coro, self.loop)
 
-    def start(self, timeout: float = 120.0) -> ServerThread:
+    def start(self, timeout: float = 120.0, wait: bool = True) -> ServerThread:
+        """Start the loop and the server; ``wait=False`` returns at once (watch ``port`` and health)."""
         self._thread.start()
-        self.call(self.server.start(), timeout)
+        self._started = self.submit(self.server.start())
+        if wait:
+            self._started.result(timeout)
         return self
 
     def stop(self, grace_s: float | None = 5.0) -> None:
