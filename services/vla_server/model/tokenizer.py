@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import torch
 from jaxtyping import Bool, Int
@@ -30,6 +30,7 @@ def clean_prompt(prompt: str) -> str:
     return cleaned
 
 
+@runtime_checkable
 class Tokenizer(Protocol):
     max_len: int
     vocab_size: int

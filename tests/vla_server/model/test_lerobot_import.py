@@ -1,0 +1,123 @@
+"""Importer for LeRobot's PI0 state-dict layout: explicit key map, padded projections, one clear error."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from services.vla_server.model import ModelInputs, get_preset
+from services.vla_server.model.lerobot_import import (
+    WeightImportError,
+    import_lerobot_pi0,
+    lerobot_key_map,
+)
+from services.vla_server.model.pi0 import ModeVLA
+
+P = "model.paligemma_with_expert."
+V = P + "paligemma.model.vision_tower.vision_model."
+L = P + "paligemma.model.language_model."
+X = P + "gemma_expert.model."
+
+
+GEMMA_PARTS = (
+    "input_layernorm",
+    "post_attention_layernorm",
+    "self_attn.q_proj",
+    "self_attn.k_proj",
+    "self_attn.v_proj",
+    "self_attn.o_proj",
+    "mlp.gate_proj",
+    "mlp.up_proj",
+    "mlp.down_proj",
+)
+
+
+def published_keys(cfg) -> set[str]:
+    """LeRobot's key names, spelled out by hand (independent of the importer's map)."""
+    keys = {V + "embeddings.patch_embedding.weight", V + "embeddings.patch_embedding.bias"}
+    keys |= {V + "embeddings.position_embedding.weight", V + "post_layernorm.weight", V + "post_layernorm.bias"}
+    for i in range(cfg.vision.depth):
+        for n in ("layer_norm1", "layer_norm2", "self_attn.q_proj", "self_attn.k_proj", "self_attn.v_proj",
+                  "self_attn.out_proj", "mlp.fc1", "mlp.fc2"):  # fmt: skip
+            keys |= {f"{V}encoder.layers.{i}.{n}.weight", f"{V}encoder.layers.{i}.{n}.bias"}
+    keys |= {
+        P + "paligemma.model.multi_modal_projector.linear.weight",
+        P + "paligemma.model.multi_modal_projector.linear.bias",
+    }
+    keys |= {L + "embed_tokens.weight", L + "norm.weight", X + "norm.weight"}
+    for base, depth in ((L, cfg.vlm.depth), (X, cfg.expert.depth)):
+        for i in range(depth):
+            for n in GEMMA_PARTS:
+                keys.add(f"{base}layers.{i}.{n}.weight")
+    for n in ("state_proj", "action_in_proj", "action_out_proj", "action_time_mlp_in", "action_time_mlp_out"):
+        keys |= {f"model.{n}.weight", f"model.{n}.bias"}
+    return keys
+
+
+def synthetic_state_dict(cfg, width: int = 32, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Random tensors in the published layout, with pi0's 32-wide padded state/action projections."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.device("meta"):
+        shapes = {k: v.shape for k, v in ModeVLA(cfg).state_dict().items()}
+    sd = {theirs: torch.randn(shapes[ours], generator=g) * 0.1 for ours, theirs in lerobot_key_map(cfg).items()}
+    ew = cfg.expert.width
+    sd["model.state_proj.weight"] = torch.randn(ew, width, generator=g) * 0.1
+    sd["model.action_in_proj.weight"] = torch.randn(ew, width, generator=g) * 0.1
+    sd["model.action_out_proj.weight"] = torch.randn(width, ew, generator=g) * 0.1
+    sd["model.action_out_proj.bias"] = torch.randn(width, generator=g) * 0.1
+    sd[P + "paligemma.lm_head.weight"] = sd[L + "embed_tokens.weight"]
+    sd[P + "gemma_expert.lm_head.weight"] = torch.zeros(cfg.vocab_size, ew)
+    return sd
+
+
+def test_key_map_spells_the_published_names():
+    cfg = get_preset("tiny")
+    assert set(lerobot_key_map(cfg).values()) == published_keys(cfg)
+
+
+def test_imports_synthetic_published_state_dict(make_inputs, make_noise):
+    cfg = get_preset("tiny")
+    sd = synthetic_state_dict(cfg)
+    model, report = import_lerobot_pi0(sd, cfg)
+    ours = model.state_dict()
+    key_map = lerobot_key_map(cfg)
+    for o, t in key_map.items():
+        if o.split(".")[0] not in ("state_proj", "action_in_proj", "action_out_proj"):
+            assert torch.equal(ours[o], sd[t]), o
+    # padded projections: 32 published columns/rows land in our first 32 dims
+    assert torch.equal(ours["state_proj.weight"][:, :32], sd["model.state_proj.weight"])
+    assert (ours["state_proj.weight"][:, 32:] == 0).all()
+    assert torch.equal(ours["action_in_proj.weight"][:, :32], sd["model.action_in_proj.weight"])
+    assert (ours["action_in_proj.weight"][:, 32:] == 0).all()
+    assert torch.equal(ours["action_out_proj.weight"][:32], sd["model.action_out_proj.weight"])
+    assert torch.equal(ours["action_out_proj.bias"][:32], sd["model.action_out_proj.bias"])
+    assert report.mapped == len(key_map) and len(report.ignored) == 2
+    assert report.fresh and all(k.startswith("mode.") for k in report.fresh)
+    # MoDE starts from scratch, so the imported model equals its backbone
+    backbone = ModeVLA(get_preset("tiny", no_force=True, no_tactile=True)).eval()
+    backbone.load_state_dict(ours, strict=False)
+    inputs: ModelInputs = make_inputs(cfg)
+    noise = make_noise(cfg)
+    assert torch.equal(model.eval().sample_actions(inputs, noise=noise), backbone.sample_actions(inputs, noise=noise))
+
+
+def test_wider_published_projections_are_cut_to_ours():
+    cfg = get_preset("tiny")
+    model, _ = import_lerobot_pi0(synthetic_state_dict(cfg, width=64), cfg)
+    assert model.state_dict()["state_proj.weight"].shape[1] == 63
+
+
+def test_broken_state_dict_names_every_bad_key():
+    cfg = get_preset("tiny")
+    sd = synthetic_state_dict(cfg)
+    gone = [L + "layers.1.mlp.up_proj.weight", X + "norm.weight"]
+    for k in gone:
+        del sd[k]
+    sd["model.paligemma_with_expert.some_new_thing.weight"] = torch.zeros(1)
+    sd[V + "encoder.layers.0.mlp.fc1.weight"] = torch.zeros(3, 3)
+    with pytest.raises(WeightImportError) as err:
+        import_lerobot_pi0(sd, cfg)
+    msg = str(err.value)
+    for k in [*gone, "model.paligemma_with_expert.some_new_thing.weight", V + "encoder.layers.0.mlp.fc1.weight"]:
+        assert k in msg
+    assert err.value.missing == sorted(gone) and len(err.value.unexpected) == 1 and len(err.value.mismatched) == 1
