@@ -1,0 +1,85 @@
+"""REST adapter over a real core (null backend): lifecycle, 409, e-stop, bad input -> 4xx problem bodies."""
+
+from __future__ import annotations
+
+import pytest
+from fastapi.testclient import TestClient
+
+from services.robot_gateway.api import create_app
+from services.robot_gateway.backends import make_backend
+from services.robot_gateway.config import GatewayConfig
+from services.robot_gateway.core import GatewayCore
+
+from .conftest import ScriptedPolicy, wait_until
+
+
+@pytest.fixture
+def client():
+    core = GatewayCore(GatewayConfig(backend="null"), make_backend("null", clock="realtime"),
+                       make_infer=lambda spec: ScriptedPolicy())  # fmt: skip
+    core.start()
+    with TestClient(create_app(core)) as c:
+        yield c
+    core.shutdown()
+
+
+def post(c: TestClient, **body):
+    return c.post("/v1/episodes", json={"task": "tabletop_pick", **body})
+
+
+def test_episode_lifecycle_and_409(client: TestClient) -> None:
+    r = post(client, max_steps=100_000, seed=3, instruction="pick up the cube")
+    assert r.status_code == 201, r.text
+    eid = r.json()["id"]
+    second = post(client)
+    assert second.status_code == 409
+    assert second.headers["content-type"].startswith("application/problem+json")
+    assert second.json()["status"] == 409 and eid in second.json()["detail"]
+    wait_until(lambda: client.get(f"/v1/episodes/{eid}").json()["step"] > 10)
+    assert client.get("/v1/robot/state").json()["episode"] == eid
+    stopped = client.post(f"/v1/episodes/{eid}/stop").json()
+    assert stopped["status"] == "stopped" and stopped["metrics"]["ticks"] == stopped["step"]
+    assert [e["id"] for e in client.get("/v1/episodes").json()["episodes"]] == [eid]
+    assert post(client, max_steps=5).status_code == 201  # the robot is free again
+    assert "dexmode_gateway_ticks" in client.get("/metrics").text
+
+
+def test_estop_refuses_new_episodes_until_reset(client: TestClient) -> None:
+    assert client.post("/v1/estop", json={"reason": "test"}).json() == {"estop": True}
+    assert client.get("/v1/robot/state").json()["estop"] is True
+    r = post(client)
+    assert r.status_code == 409 and "e-stop" in r.json()["detail"]
+    client.post("/v1/estop/reset")
+    assert post(client, max_steps=5).status_code == 201
+
+
+@pytest.mark.parametrize(
+    ("body", "status", "needle"),
+    [
+        ({"task": "tabletop_pik"}, 422, "did you mean ['tabletop_pick'"),
+        ({"task": "tabletop_pick", "mode": "dance"}, 422, "mode"),
+        ({"task": "tabletop_pick", "max_steps": 0}, 422, "max_steps"),
+        ({"task": "tabletop_pick", "seed": -1}, 422, "seed"),
+        ({"task": "tabletop_pick", "bogus": 1}, 422, "bogus"),
+        ({"task": "tabletop_pick", "policy": {"copilot_hand": "middle"}}, 422, "copilot_hand"),
+        ({"task": "tabletop_pick", "policy": {"axis": "q"}}, 422, "axis"),
+        ({"instruction": "no task"}, 422, "task"),
+        ([1, 2, 3], 422, "body"),
+    ],
+)
+def test_bad_input_is_4xx_with_a_clear_body(client: TestClient, body, status: int, needle: str) -> None:
+    r = client.post("/v1/episodes", json=body)
+    assert r.status_code == status, r.text
+    problem = r.json()
+    assert problem["status"] == status and needle in problem["detail"]
+
+
+def test_malformed_json_unknown_ids_and_routes(client: TestClient) -> None:
+    r = client.post("/v1/episodes", content=b"{not json", headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    assert client.get("/v1/episodes/nope").status_code == 404
+    assert client.post("/v1/episodes/nope/stop").status_code == 404
+    assert client.get("/v1/nothing").status_code == 404
+    assert client.get("/v1/estop").status_code == 405
+    assert client.get("/healthz").json() == {"status": "ok"}
+    assert client.get("/readyz").status_code == 200

@@ -1,0 +1,115 @@
+"""The control loop in-process on the null backend: logging, alignment, lockstep, outages, copilot, e-stop."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.common import embodiment as emb
+from services.robot_gateway.backends import make_backend
+from services.robot_gateway.config import EpisodeSpec, GatewayConfig
+from services.robot_gateway.loop import ControlLoop, LoopDeps
+from services.robot_gateway.sinks import MemorySink
+
+from .conftest import ScriptedCopilot, ScriptedPolicy, wait_until
+
+
+def run_loop(spec: EpisodeSpec, policy=None, copilot=None, clock="realtime", latency_ticks=None, start=True):
+    backend = make_backend("null", clock=clock)
+    backend.connect()
+    backend.record = True
+    sink = MemorySink(keep=100_000)
+    cfg = GatewayConfig(backend="null", lockstep_latency_ticks=latency_ticks, copilot_stale_s=0.15)
+    deps = LoopDeps(backend, sink, policy, copilot.open if copilot else None)
+    loop = ControlLoop("t", spec, cfg, deps)
+    if start:
+        loop.start()
+    return loop, backend, sink
+
+
+def kinds(sink: MemorySink) -> list[str]:
+    return [k for k, _, _ in sink.events]
+
+
+def test_frames_are_the_ticks_that_ran_and_what_the_backend_received(policy: ScriptedPolicy) -> None:
+    loop, backend, sink = run_loop(EpisodeSpec("tabletop_pick", max_steps=60), policy)
+    assert loop.join(10) and loop.status == "completed"
+    steps = [f.step for f in sink.frames]
+    assert steps == list(range(60))
+    assert len(backend.received) == 60
+    for f, got in zip(sink.frames, backend.received, strict=True):
+        assert np.array_equal(f.command[: emb.STATE_DIM], got)
+    assert kinds(sink)[0] == "start" and kinds(sink)[-1] == "stop"
+    assert {f.hand_sources for f in list(sink.frames)[5:]} == {("vla", "vla")}
+
+
+def test_lockstep_places_chunks_latency_ticks_ahead() -> None:
+    pol = ScriptedPolicy(latency_s=0.05)  # 50 ms = 2.5 ticks -> 3 ticks when measured
+    loop, _, sink = run_loop(EpisodeSpec("tabletop_pick", max_steps=120, chunk_threshold=10), pol, clock="lockstep")
+    assert loop.join(30)
+    chunks = [f for k, _, f in sink.events if k == "chunk"]
+    assert chunks and all(c["arrival"] - c["obs_step"] == 3 for c in chunks)
+    first = chunks[0]["arrival"]
+    assert all(f.hand_sources == ("hold", "hold") for f in list(sink.frames)[:first])
+    assert sink.frames[first].hand_sources == ("vla", "vla")
+    loop2, _, sink2 = run_loop(
+        EpisodeSpec("tabletop_pick", max_steps=80), ScriptedPolicy(), clock="lockstep", latency_ticks=5
+    )
+    assert loop2.join(30)
+    assert all(f["arrival"] - f["obs_step"] == 5 for k, _, f in sink2.events if k == "chunk")
+
+
+def test_dead_vla_holds_within_one_tick_and_resumes() -> None:
+    pol = ScriptedPolicy()
+    loop, backend, sink = run_loop(EpisodeSpec("tabletop_pick", max_steps=100_000, chunk_threshold=49), pol)
+    wait_until(lambda: loop.step > 20)
+    pol.down = True
+    wait_until(lambda: "vla_lost" in kinds(sink))
+    lost_step = next(s for k, s, _ in sink.events if k == "vla_lost")
+    wait_until(lambda: loop.step > lost_step + 10)
+    after = [f for f in list(sink.frames) if f.step >= lost_step]
+    assert all(f.hand_sources == ("hold", "hold") and f.arm_source == "hold" for f in after)
+    held = [f.command[: emb.STATE_DIM] for f in after]
+    assert all(np.array_equal(h, held[0]) for h in held)  # hold = the last command, never a stale chunk
+    pol.down = False
+    wait_until(lambda: "vla_restored" in kinds(sink), timeout=5)
+    wait_until(lambda: sink.frames[-1].hand_sources == ("vla", "vla"), timeout=5)
+    loop.stop()
+    assert loop.join(5)
+
+
+def test_trigger_engages_copilot_for_the_configured_hand_and_copilot_outage_holds() -> None:
+    pol, cop = ScriptedPolicy(trigger_from=40), ScriptedCopilot()
+    spec = EpisodeSpec("tabletop_pick_left", max_steps=100_000, chunk_threshold=49)
+    loop, backend, sink = run_loop(spec, pol, cop)
+    wait_until(lambda: any(f.hand_sources == ("copilot", "vla") for f in list(sink.frames)), timeout=10)
+    engage = next((s, f) for k, s, f in sink.events if k == "copilot_engage")
+    assert engage[1]["side"] == "left" and engage[1]["skill"] == "hold" and engage[0] >= 40
+    wait_until(lambda: loop.step > engage[0] + 30)
+    frames = [f for f in list(sink.frames) if f.step > engage[0] + 5]
+    assert all(f.hand_sources == ("copilot", "vla") for f in frames) and all(f.trigger == 1.0 for f in frames)
+    # the copilot's targets (prev + 0.002 per copilot step) reach the backend: the left hand keeps moving
+    lh = [backend.received[f.step][emb.LEFT_HAND] for f in frames]
+    assert np.all(lh[-1] > lh[0])
+    cop.down = True
+    wait_until(lambda: "copilot_lost" in kinds(sink), timeout=5)
+    wait_until(lambda: sink.frames[-1].hand_sources == ("hold", "vla"), timeout=5)
+    cop.down = False
+    wait_until(lambda: sink.frames[-1].hand_sources == ("copilot", "vla"), timeout=5)
+    loop.stop()
+    assert loop.join(5)
+    assert kinds(sink)[-2:] == ["copilot_release", "stop"]
+
+
+def test_estop_holds_until_reset(policy: ScriptedPolicy) -> None:
+    loop, backend, sink = run_loop(EpisodeSpec("tabletop_pick", max_steps=100_000), policy)
+    wait_until(lambda: loop.step > 10)
+    loop.d.estop.set()
+    s0 = loop.step + 1
+    wait_until(lambda: loop.step > s0 + 10)
+    held = [f for f in list(sink.frames) if f.step >= s0]
+    assert all(f.hand_sources == ("hold", "hold") for f in held)
+    assert all(np.array_equal(f.command[:63], held[0].command[:63]) for f in held)
+    loop.d.estop.clear()
+    wait_until(lambda: sink.frames[-1].hand_sources == ("vla", "vla"), timeout=5)
+    loop.stop()
+    assert loop.join(5)
