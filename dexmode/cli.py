@@ -10,15 +10,26 @@ import importlib
 import json
 import logging
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
-app = typer.Typer(help="DexMoDE: MoDE-VLA + IMCopilot for bimanual dexterous manipulation.", no_args_is_help=True)
-episodes_app = typer.Typer(help="Inspect and delete logged episodes (Redis Streams).", no_args_is_help=True)
-health_app = typer.Typer(help="Health probes (used by compose healthchecks).", no_args_is_help=True)
-serve_app = typer.Typer(help="Run a service.", no_args_is_help=True)
+app = typer.Typer(
+    pretty_exceptions_show_locals=False,
+    help="DexMoDE: MoDE-VLA + IMCopilot for bimanual dexterous manipulation.",
+    no_args_is_help=True,
+)
+episodes_app = typer.Typer(
+    pretty_exceptions_show_locals=False,
+    help="Inspect and delete logged episodes (Redis Streams).",
+    no_args_is_help=True,
+)
+health_app = typer.Typer(
+    pretty_exceptions_show_locals=False, help="Health probes (used by compose healthchecks).", no_args_is_help=True
+)
+serve_app = typer.Typer(pretty_exceptions_show_locals=False, help="Run a service.", no_args_is_help=True)
 app.add_typer(episodes_app, name="episodes")
 app.add_typer(health_app, name="health")
 app.add_typer(serve_app, name="serve")
@@ -75,11 +86,13 @@ def _mount_all() -> None:
 
 @app.command()
 def up(
-    only: Annotated[list[str] | None, typer.Option("--only", help="Start only these services (and dependencies).")] = None,
+    only: Annotated[
+        list[str] | None, typer.Option("--only", help="Start only these services (and dependencies).")
+    ] = None,
     log_dir: Annotated[Path, typer.Option(help="Per-service logs.")] = Path("out/logs"),
 ) -> None:
     """Start the services of docker-compose.yml as local processes; Ctrl-C stops them all."""
-    from dexmode.launcher import LaunchError, Launcher, run_forever
+    from dexmode.launcher import Launcher, LaunchError, run_forever
 
     _setup_logging()
     launcher = Launcher(only=only, log_dir=log_dir)
@@ -143,19 +156,21 @@ RedisOpt = Annotated[str | None, typer.Option("--redis-url", help="Redis URL (de
 
 @episodes_app.command("list")
 def episodes_list(redis_url: RedisOpt = None, as_json: Annotated[bool, typer.Option("--json")] = False) -> None:
-    """List logged episodes, newest last."""
+    """List logged episodes in start order: id, task, mode, status, frames."""
     from services.common.errors import DexmodeError
 
     try:
-        rows = _reader(redis_url).list_episodes()
+        reader = _reader(redis_url)
+        rows = [(eid, reader.metadata(eid), reader.frame_count(eid)) for eid in reader.list_episodes()]
     except (DexmodeError, OSError) as exc:
         _fail(str(exc))
     if as_json:
-        typer.echo(json.dumps([_jsonable(r) for r in rows], indent=2))
+        typer.echo(json.dumps([{**_jsonable(m), "frames": n} for _, m, n in rows], indent=2))
         return
-    for r in rows:
-        d = _jsonable(r)
-        typer.echo("  ".join(f"{k}={d[k]}" for k in ("id", "task", "status", "n_frames") if k in d) or str(d))
+    if not rows:
+        typer.echo("no episodes")
+    for eid, meta, n in rows:
+        typer.echo(f"{eid}  task={meta.task}  mode={meta.mode}  status={meta.status}  frames={n}")
 
 
 @episodes_app.command("show")
@@ -167,7 +182,7 @@ def episodes_show(episode_id: str, redis_url: RedisOpt = None) -> None:
         summary = _reader(redis_url).summary(episode_id)
     except (DexmodeError, OSError, LookupError) as exc:
         _fail(str(exc))
-    typer.echo(json.dumps(_jsonable(summary), indent=2))
+    typer.echo(json.dumps({**_jsonable(summary), "duration_s": round(summary.duration_s, 3)}, indent=2))
 
 
 @episodes_app.command("delete")
@@ -186,8 +201,8 @@ def _jsonable(obj: Any) -> Any:
     import dataclasses
 
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {k: _jsonable(v) for k, v in dataclasses.asdict(obj).items()}
-    if isinstance(obj, dict):
+        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Mapping):
         return {str(k): _jsonable(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
         return [_jsonable(v) for v in obj]

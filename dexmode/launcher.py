@@ -77,7 +77,9 @@ class Launcher:
         compose_file: the compose file; the repo's by default.
     """
 
-    def __init__(self, only: Iterable[str] | None = None, log_dir: Path = Path("out/logs"), compose_file: Path | None = None):
+    def __init__(
+        self, only: Iterable[str] | None = None, log_dir: Path = Path("out/logs"), compose_file: Path | None = None
+    ):
         self._compose_file = compose_file
         self._only = list(only) if only else None
         self.log_dir = log_dir

@@ -1,4 +1,4 @@
-# Robot gateway: control loop + REST + MuJoCo backend. No torch in this image.
+# Robot gateway: control loop + REST + MuJoCo backend. The image carries no deep-learning framework.
 FROM python:3.11-slim
 ENV PYTHONUNBUFFERED=1 MUJOCO_GL=egl
 RUN apt-get update && apt-get install -y --no-install-recommends libegl1 libgl1 libgles2 && rm -rf /var/lib/apt/lists/*

@@ -3,7 +3,7 @@ from services.common import embodiment as emb
 
 def test_dims_and_slices_follow_design():
     assert emb.STATE_DIM == 63 and emb.ACTION_DIM == 64
-    assert (emb.ARM, emb.HAND, emb.BODY, emb.TRIGGER) == (slice(0, 14), slice(14, 58), slice(58, 63), 63)
+    assert (slice(0, 14), slice(14, 58), slice(58, 63), 63) == (emb.ARM, emb.HAND, emb.BODY, emb.TRIGGER)
     assert emb.FORCE_DIM == 14 and emb.TACTILE_DIM == 60
     assert emb.ACTION_NAMES[emb.TRIGGER] == emb.TRIGGER_NAME
 

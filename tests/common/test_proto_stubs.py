@@ -11,7 +11,10 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_generated_stubs_are_not_stale(tmp_path):
     env_py = str(Path(sys.executable))
     subprocess.run(
-        ["bash", str(ROOT / "scripts/gen_proto.sh"), str(tmp_path)], check=True, cwd=ROOT, env={"PYTHON": env_py, "PATH": "/usr/bin:/bin"}
+        ["bash", str(ROOT / "scripts/gen_proto.sh"), str(tmp_path)],
+        check=True,
+        cwd=ROOT,
+        env={"PYTHON": env_py, "PATH": "/usr/bin:/bin"},
     )
     committed = ROOT / "services/common/proto_gen/dexmode/v1"
     fresh = tmp_path / "dexmode/v1"

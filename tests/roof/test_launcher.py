@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from dexmode.launcher import LaunchError, Launcher, selection
 from dexmode.compose import load_compose
+from dexmode.launcher import Launcher, LaunchError, selection
 
 FAKE = """
 name: t
@@ -84,7 +84,10 @@ def test_dexmode_up_embedded_redis_then_sigterm(tmp_path):
     exe = Path(sys.executable).with_name("dexmode")
     proc = subprocess.Popen(
         [str(exe), "up", "--only", "redis", "--log-dir", str(tmp_path)],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     lines = []
     deadline = time.monotonic() + 30

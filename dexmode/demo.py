@@ -1,0 +1,72 @@
+"""`make demo` / `dexmode demo`: the most complete main job on the embedded default.
+
+Today that is an autonomous episode through the whole stack when every service of the compose file is
+built (``autonomous``); otherwise a synthetic 10-second episode recorded through the real episode log
+(``synthetic``). Every line printed reports something that was done and read back.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from pathlib import Path
+
+from services.common import embodiment as emb
+
+
+def run_demo(out: Path, seconds: float = 10.0, mode: str = "auto") -> int:
+    """Run the demo; returns a process exit code."""
+    if mode == "auto":
+        mode = "autonomous" if _stack_is_built() and _autonomous_available() else "synthetic"
+    if mode == "autonomous":
+        from dexmode.demo_autonomous import run_autonomous_demo
+
+        return run_autonomous_demo(out=out, seconds=seconds)
+    return run_synthetic_demo(out=out, seconds=seconds)
+
+
+def _stack_is_built() -> bool:
+    import importlib.util
+
+    needed = ("services.robot_gateway.cli", "services.vla_server.cli", "services.copilot_server.cli", "sim.cli")
+    return all(importlib.util.find_spec(m) is not None for m in needed)
+
+
+def run_synthetic_demo(out: Path, seconds: float = 10.0) -> int:
+    """Embedded Redis → a synthetic episode through the real writer → read back → print and plot it."""
+    from dexmode.report import load_series, plot_episode, write_gif
+    from services.common.episode_log import EpisodeReader
+    from services.common.episode_log.synthetic import record_synthetic_episode
+    from services.common.redis_conn import EmbeddedRedis
+
+    ticks = int(round(seconds * emb.CONTROL_HZ))
+    episode_id = f"demo-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
+    with EmbeddedRedis() as redis_srv:
+        print(f"[demo] embedded Redis {redis_srv.url} (pid {redis_srv.pid})")
+        t0 = time.perf_counter()
+        wrote = record_synthetic_episode(redis_srv.url, episode_id, ticks=ticks, image_every=emb.CONTROL_HZ)
+        dt = time.perf_counter() - t0
+        print(
+            f"[demo] recorded synthetic episode {episode_id}: {wrote.frames} frames, {wrote.events} events, "
+            f"{wrote.images} JPEG images in {dt * 1e3:.0f} ms"
+        )
+        with EpisodeReader(redis_srv.url) as reader:
+            s = reader.summary(episode_id)
+            print(f"[demo] read back: {s.ticks} ticks, steps {s.first_step}..{s.last_step}, {s.duration_s:.2f} s")
+            print(f"[demo]   events: {dict(s.events_by_kind)}")
+            print(f"[demo]   cameras: {dict(s.cameras)}")
+            from services.common.episode_log import episode_keys
+
+            print(f"[demo]   stored under: {', '.join(episode_keys(episode_id))}")
+            out.mkdir(parents=True, exist_ok=True)
+            plot = plot_episode(load_series(reader, episode_id), out / "episode.png", title=f"synthetic {episode_id}")
+            n = write_gif(reader, episode_id, out / "head_left.gif")
+            print(f"[demo] wrote {plot} and {out / 'head_left.gif'} ({n} frames) from the log")
+    print("[demo] embedded Redis stopped; the synthetic demo keeps nothing (its Redis had no persistence)")
+    return 0
+
+
+def _autonomous_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("dexmode.demo_autonomous") is not None
