@@ -10,7 +10,7 @@ from types import MappingProxyType
 from services.common import embodiment as emb
 from services.common.episode_log import schema
 from services.common.episode_log.records import Event, Frame, ImageRecord
-from services.common.errors import NotFoundError
+from services.common.errors import NotFoundError, ValidationError
 from services.common.redis_conn import connect
 
 _KNOWN = frozenset(
@@ -167,10 +167,18 @@ class EpisodeReader:
     def images(self, episode_id: str, camera: str | None = None) -> Iterator[ImageRecord]:
         """JPEG frames in (step, camera) order, optionally of one camera, fetched lazily."""
         self._require(episode_id)
-        want = schema.CAMERA_INDEX[emb.CAMERA_ALIASES.get(camera, camera)] if camera is not None else None
-        for eid, data in self._entries(schema.images_key(episode_id)):
-            if want is None or schema.parse_entry_id(eid)[1] == want:
-                yield ImageRecord.from_msgpack(data)
+        want = None
+        if camera is not None:
+            cam = emb.CAMERA_ALIASES.get(camera, camera)
+            if cam not in schema.CAMERA_INDEX:
+                raise ValidationError("camera", f"unknown camera {camera!r}; expected one of {list(emb.CAMERAS)}")
+            want = schema.CAMERA_INDEX[cam]
+        entries = self._entries(schema.images_key(episode_id))
+        return (
+            ImageRecord.from_msgpack(data)
+            for eid, data in entries
+            if want is None or schema.parse_entry_id(eid)[1] == want
+        )
 
     def events(self, episode_id: str, kind: str | None = None) -> list[Event]:
         """Events in order, optionally of one kind."""

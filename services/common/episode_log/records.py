@@ -36,7 +36,8 @@ def _f32(name: str, value: Any, dim: int, *, allow_nan: bool = False) -> np.ndar
         raise ValidationError(name, f"expected shape [{dim}], got {list(arr.shape)}")
     if arr.dtype.kind != "f":
         raise ValidationError(name, f"expected a floating-point array (float32), got dtype {arr.dtype}")
-    out = np.array(arr, dtype=_F32, copy=True)
+    with np.errstate(over="ignore"):  # an overflow to Inf is reported below, by name
+        out = np.array(arr, dtype=_F32, copy=True)
     if allow_nan:
         if np.isinf(out).any():
             raise ValidationError(name, "contains Inf (NaN is allowed here, Inf is not)")

@@ -33,6 +33,26 @@ class SyntheticEpisode:
     images: int
 
 
+def random_frame(step: int, rng: np.random.Generator, *, with_chunk: bool = True, t0: float = 0.0) -> Frame:
+    """A full-size frame of random float32 values (tests, benchmarks); deterministic given ``rng`` and ``t0``.
+
+    Without a chunk the VLA action is NaN.
+    """
+    f32 = np.float32
+    return Frame(
+        step=step,
+        state=rng.standard_normal(emb.STATE_DIM, dtype=f32),
+        action=rng.standard_normal(emb.ACTION_DIM, dtype=f32),
+        force=rng.standard_normal(emb.FORCE_DIM, dtype=f32),
+        tactile=rng.standard_normal(emb.TACTILE_DIM, dtype=f32),
+        vla_action=rng.standard_normal(emb.ACTION_DIM, dtype=f32) if with_chunk else None,  # type: ignore[arg-type]
+        hand_source=("vla", "copilot"),
+        trigger=float(rng.uniform()),
+        sim_time=step / emb.CONTROL_HZ,
+        wall_time=t0 + step / emb.CONTROL_HZ,
+    )
+
+
 def _image(step: int, camera_index: int) -> np.ndarray:
     """A 224x224 RGB frame: a colour gradient per camera and a disc that moves with the step."""
     h, w = emb.IMAGE_HEIGHT, emb.IMAGE_WIDTH
