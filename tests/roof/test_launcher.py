@@ -24,7 +24,7 @@ services:
     command: ["{py}", "-m", "http.server", "{port}", "--bind", "127.0.0.1"]
     environment: {{REDIS_URL: "${{REDIS_URL:-redis://redis:6379/0}}"}}
     depends_on: {{redis: {{condition: service_healthy}}}}
-    healthcheck: {{test: ["CMD", "{py}", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:{port}/')"], interval: 0.2s, retries: 50}}
+    healthcheck: {{test: ["CMD", "{py}", "-c", "{probe}"], interval: 0.2s, retries: 50}}
   broken:
     image: x
     command: ["{py}", "-c", "import sys; print('boom'); sys.exit(3)"]
@@ -43,7 +43,9 @@ def _free_port() -> int:
 @pytest.fixture
 def compose_file(tmp_path: Path) -> Path:
     path = tmp_path / "compose.yml"
-    path.write_text(FAKE.format(py=sys.executable, port=_free_port()))
+    port = _free_port()
+    probe = f"import urllib.request; urllib.request.urlopen('http://127.0.0.1:{port}/')"
+    path.write_text(FAKE.format(py=sys.executable, port=port, probe=probe))
     return path
 
 
