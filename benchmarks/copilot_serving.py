@@ -1,0 +1,149 @@
+"""Copilot serving latency: one policy step in-process, over a loopback ``Control`` stream, and via ``Act``.
+
+    .venv/bin/python benchmarks/copilot_serving.py [--steps 2000] [--json]
+
+Budget (DESIGN §10 / issue 6): a Control step's round trip p99 ≤ 2 ms on loopback. Uses the shipped
+checkpoints when present, otherwise a same-shaped random student written to a temp dir.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.common.clients.copilot import CopilotClient
+from services.common.types import HandObservation
+from services.copilot_server.checkpoint import available_skills
+from services.copilot_server.engine import CopilotEngine
+
+BUDGET_P99_MS = 2.0
+
+
+def _obs(rng: np.random.Generator, k: int) -> HandObservation:
+    return HandObservation(
+        side="right",
+        joint_pos=rng.uniform(0, 1, 22),
+        prev_target=rng.uniform(0, 1, 22),
+        tactile=rng.normal(0, 0.5, 30),
+        skill="rotate",
+        axis="z+",
+        step=k,
+    )
+
+
+def _pct(xs: list[float]) -> dict[str, float]:
+    a = np.asarray(xs) * 1e3
+    return {"p50_ms": round(float(np.percentile(a, 50)), 4), "p99_ms": round(float(np.percentile(a, 99)), 4)}
+
+
+def _root() -> Path | None:
+    if "rotate" in available_skills():
+        return None
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from tests.copilot_server.conftest import write_checkpoint
+
+    tmp = Path(tempfile.mkdtemp())
+    write_checkpoint(tmp, "rotate")
+    return tmp
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_serving(target: str, timeout: float = 30.0) -> None:
+    import grpc
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    deadline = time.time() + timeout
+    with grpc.insecure_channel(target) as ch:
+        stub = health_pb2_grpc.HealthStub(ch)
+        while time.time() < deadline:
+            try:
+                if (
+                    stub.Check(health_pb2.HealthCheckRequest(), timeout=1).status
+                    == health_pb2.HealthCheckResponse.SERVING
+                ):
+                    return
+            except grpc.RpcError:
+                pass
+            time.sleep(0.2)
+    raise TimeoutError(f"{target} not SERVING after {timeout}s")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    root = _root()
+    rng = np.random.default_rng(0)
+    obs = [_obs(rng, k) for k in range(args.steps)]
+
+    engine = CopilotEngine.from_checkpoints(root)
+    stream = engine.open_stream()
+    for o in obs[:100]:
+        engine.step(stream, o)
+    core = []
+    for o in obs:
+        t0 = time.perf_counter()
+        engine.step(stream, o)
+        core.append(time.perf_counter() - t0)
+
+    port = _free_port()
+    # The server runs in its own process, as in deployment (a same-process server shares the client's GIL).
+    cmd = [sys.executable, "-c", "from services.copilot_server.cli import serve_app; serve_app()"]
+    cmd += ["--host", "127.0.0.1", "--port", str(port), "--grace-s", "1"]
+    if root is not None:
+        cmd += ["--checkpoints", str(root)]
+    proc = subprocess.Popen(cmd, stderr=subprocess.DEVNULL)
+    ctrl, act = [], []
+    client = CopilotClient(f"127.0.0.1:{port}")
+    client.wait_ready(30)
+    _wait_serving(f"127.0.0.1:{port}")
+    with client, client.control() as hand:
+        for o in obs[:200]:
+            hand.step(o)
+            client.act(o)
+        for o in obs:
+            t0 = time.perf_counter()
+            hand.step(o)
+            ctrl.append(time.perf_counter() - t0)
+        for o in obs[: args.steps // 2]:
+            t0 = time.perf_counter()
+            client.act(o)
+            act.append(time.perf_counter() - t0)
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(15)
+
+    result = {
+        "steps": args.steps,
+        "checkpoint": "shipped" if root is None else "random (same shape)",
+        "core_step": _pct(core),
+        "grpc_control_step": _pct(ctrl),
+        "grpc_act": _pct(act),
+        "budget_p99_ms": BUDGET_P99_MS,
+    }
+    result["within_budget"] = result["grpc_control_step"]["p99_ms"] <= BUDGET_P99_MS
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        for k, v in result.items():
+            print(f"{k:>20}: {v}")
+
+
+if __name__ == "__main__":
+    main()

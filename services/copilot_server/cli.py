@@ -1,0 +1,169 @@
+"""IMCopilot commands; the roof CLI mounts them (typer and stdlib only at module level):
+
+dexmode train copilot --skill rotate --object all --steps 20000000 [--resume]
+dexmode eval copilot --skill rotate --trials 30 --json
+dexmode serve copilot --port 50061
+dexmode copilot ping --target HOST:PORT --json
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import typer
+
+train_app = typer.Typer(help="Train an IMCopilot skill (PPO teacher, then the distilled student).")
+eval_app = typer.Typer(help="Evaluate an IMCopilot skill: the Table-I analog per object.")
+serve_app = typer.Typer(help="Serve the IMCopilot skills over gRPC (dexmode.v1.CopilotService).")
+ping_app = typer.Typer(help="Talk to a running copilot server.", no_args_is_help=True)
+
+
+@train_app.command("copilot")
+def train(
+    skill: str = typer.Option("rotate", help="rotate | hold"),
+    object_: str = typer.Option("all", "--object", help="pingpong | tennis | apple | all (one policy across them)"),
+    steps: int = typer.Option(20_000_000, help="teacher env-steps (PPO)"),
+    student_steps: int = typer.Option(2_000_000, help="student env-steps (distillation); 0 skips the student"),
+    phase: str = typer.Option("both", help="teacher | student | both"),
+    resume: bool = typer.Option(False, "--resume/--fresh", help="continue from the run's last checkpoint"),
+    num_envs: int = typer.Option(256, help="parallel environments"),
+    threads: int = typer.Option(2, help="env worker threads"),
+    seed: int = typer.Option(0),
+    run_dir: Path = typer.Option(None, help="where metrics and resume state go (default runs/copilot/<skill>)"),
+) -> None:
+    """Train ``skill``; writes CSV + TensorBoard metrics (each reward term) and the shipped checkpoint."""
+    from services.copilot_server.train import TrainOptions, run
+
+    opts = TrainOptions(
+        skill=skill,
+        objects=object_,
+        teacher_steps=steps,
+        student_steps=student_steps,
+        phase=phase,
+        resume=resume,
+        num_envs=num_envs,
+        threads=threads,
+        seed=seed,
+        run_dir=run_dir,
+    )
+    run(opts)
+
+
+@eval_app.command("copilot")
+def evaluate(
+    skill: str = typer.Option("rotate"),
+    trials: int = typer.Option(30, help="trials per object"),
+    axis: str = typer.Option("z+", help="target axis for rotate"),
+    objects: str = typer.Option("pingpong,tennis,apple"),
+    seed: int = typer.Option(1000, help="evaluation seed (disjoint from training seeds)"),
+    baseline: bool = typer.Option(True, "--baseline/--no-baseline", help="also run the open-loop finger gait"),
+    teacher: bool = typer.Option(True, "--teacher/--no-teacher", help="also run the privileged teacher"),
+    as_json: bool = typer.Option(False, "--json", help="print the JSON instead of the table"),
+    out: Path = typer.Option(None, help="write the JSON here (default: beside the checkpoint, eval.json)"),
+    threads: int = typer.Option(2),
+) -> None:
+    """Success (≥ 2π about the axis within 20 s, no drop), drop rate and mean rad/s per object."""
+    from services.copilot_server.evaluate import EvalOptions, format_table, run_eval
+
+    opts = EvalOptions(
+        skill=skill,
+        trials=trials,
+        axis=axis,
+        objects=tuple(o for o in objects.split(",") if o),
+        seed=seed,
+        baseline=baseline,
+        teacher=teacher,
+        threads=threads,
+    )
+    result = run_eval(opts, out=out)
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+    else:
+        typer.echo(format_table(result))
+
+
+@serve_app.command("copilot")
+def serve(
+    host: str = typer.Option("0.0.0.0"),
+    port: int = typer.Option(50061),
+    metrics_port: int = typer.Option(None, help="Prometheus HTTP port (off by default)"),
+    checkpoints: Path = typer.Option(None, help="checkpoint root (default: the shipped ones)"),
+    skills: str = typer.Option("", help="comma-separated subset of skills to serve"),
+    grace_s: float = typer.Option(5.0, help="SIGTERM grace period"),
+) -> None:
+    """Serve until SIGTERM; the bearer token, when wanted, comes from ``DEXMODE_COPILOT_TOKEN``."""
+    import asyncio
+
+    from services.common.grpc_server import configure_json_logging
+    from services.copilot_server.server import ServeOptions
+    from services.copilot_server.server import serve as serve_forever
+
+    configure_json_logging("copilot_server")
+    opts = ServeOptions(
+        host=host,
+        port=port,
+        token=os.environ.get("DEXMODE_COPILOT_TOKEN") or None,
+        metrics_port=metrics_port,
+        grace_s=grace_s,
+        checkpoints=checkpoints,
+        skills=tuple(s for s in skills.split(",") if s) or None,
+    )
+    asyncio.run(serve_forever(opts))
+
+
+@ping_app.command("ping")
+def ping(
+    target: str = typer.Option("127.0.0.1:50061"),
+    as_json: bool = typer.Option(False, "--json"),
+    timeout: float = typer.Option(3.0),
+) -> None:
+    """Health, skills and one Act round trip per skill; exit 1 when the server is not serving."""
+    import grpc
+    import numpy as np
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    from services.common.clients.copilot import CopilotClient
+    from services.common.errors import DexmodeError
+    from services.common.types import HandObservation
+
+    report: dict[str, object] = {"target": target}
+    token = os.environ.get("DEXMODE_COPILOT_TOKEN") or None
+    try:
+        with grpc.insecure_channel(target) as ch:
+            resp = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(service=""), timeout=timeout)
+            report["health"] = health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
+        with CopilotClient(target, timeout=timeout, token=token) as client:
+            skills = client.list_skills()
+            report["skills"] = [s.__dict__ | {"axes": list(s.axes)} for s in skills]
+            rtt: dict[str, float] = {}
+            for s in skills:
+                z = np.zeros(22, dtype=np.float32)
+                obs = HandObservation("right", z, z, np.zeros(30, dtype=np.float32), skill=s.name, axis=s.axes[0])
+                t0 = time.perf_counter()
+                client.act(obs)
+                rtt[s.name] = round((time.perf_counter() - t0) * 1e3, 3)
+            report["act_ms"] = rtt
+        report["ok"] = report["health"] == "SERVING"
+    except (grpc.RpcError, DexmodeError) as err:
+        report["ok"] = False
+        report["error"] = str(err.details() if isinstance(err, grpc.RpcError) and hasattr(err, "details") else err)
+    if as_json:
+        typer.echo(json.dumps(report, indent=2))
+    else:
+        for k, v in report.items():
+            typer.echo(f"{k}: {v}")
+    if not report["ok"]:
+        sys.exit(1)
+
+
+@ping_app.command("skills")
+def skills(target: str = typer.Option("127.0.0.1:50061"), timeout: float = typer.Option(3.0)) -> None:
+    """List the skills a server serves, as JSON."""
+    from services.common.clients.copilot import CopilotClient
+
+    with CopilotClient(target, timeout=timeout, token=os.environ.get("DEXMODE_COPILOT_TOKEN") or None) as client:
+        typer.echo(json.dumps([s.__dict__ | {"axes": list(s.axes)} for s in client.list_skills()], indent=2))

@@ -1,0 +1,200 @@
+"""``dexmode eval copilot``: the Table-I analog per object for the student, the teacher and the gait baseline.
+
+A trial is one randomized episode (domain randomization on, seeds disjoint from training) run for 20 s:
+
+- ``rotate``: success = the object turned ≥ 2π about the target axis within 20 s and was never dropped;
+- ``hold``: success = the object was never dropped in 20 s of random wrenches.
+
+Per object: success rate, drop rate, mean rotation speed about the axis (rad/s, over the time held).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from services.copilot_server.checkpoint import CHECKPOINT_ROOT, SkillConfig, load_config, skill_dir
+from services.copilot_server.envs import SKILL_PRESETS, sim_config
+from services.copilot_server.gait_baseline import FingerGait
+from services.copilot_server.policy import StudentPolicy, TeacherPolicy
+
+Controller = Callable[[dict[str, np.ndarray], Any], np.ndarray]
+"""``(obs, env) -> Δθ [N, 22]``: obs is the sim's dict (``policy``, ``critic``)."""
+
+
+@dataclass(frozen=True)
+class EvalOptions:
+    skill: str = "rotate"
+    trials: int = 30
+    axis: str = "z+"
+    objects: tuple[str, ...] = ("pingpong", "tennis", "apple")
+    seed: int = 1000
+    baseline: bool = True
+    teacher: bool = True
+    threads: int = 2
+    seconds: float = 20.0
+    root: Path | None = None
+
+
+def load_student(skill: str, root: Path | None = None) -> tuple[StudentPolicy, SkillConfig]:
+    cfg = load_config(skill, root)
+    pol = StudentPolicy(cfg.obs.obs_dim, cfg.latent_dim, cfg.obs.hand_dof, cfg.head_hidden, cfg.adapt_hidden)
+    pol.load_state_dict(load_file(str(skill_dir(skill, root) / "student.safetensors")))
+    return pol.eval().requires_grad_(False), cfg
+
+
+def load_teacher(skill: str, root: Path | None = None) -> TeacherPolicy:
+    cfg = load_config(skill, root)
+    pol = TeacherPolicy(
+        cfg.obs.obs_dim, cfg.priv_dim, cfg.latent_dim, cfg.obs.hand_dof, cfg.head_hidden, cfg.encoder_hidden
+    )
+    pol.load_state_dict(load_file(str(skill_dir(skill, root) / "teacher.safetensors")))
+    return pol.eval().requires_grad_(False)
+
+
+def student_controller(policy: StudentPolicy) -> Controller:
+    def act(obs: dict[str, np.ndarray], env: Any) -> np.ndarray:
+        with torch.inference_mode():
+            return policy(torch.from_numpy(obs["policy"])).numpy()
+
+    return act
+
+
+def teacher_controller(policy: TeacherPolicy) -> Controller:
+    def act(obs: dict[str, np.ndarray], env: Any) -> np.ndarray:
+        d = obs["policy"].shape[1]
+        with torch.inference_mode():
+            return policy(torch.from_numpy(obs["policy"]), torch.from_numpy(obs["critic"][:, d:])).numpy()
+
+    return act
+
+
+def gait_controller(skill: str, axis: str, seed: int) -> Controller:
+    """Open loop: the gait's joint targets turned into Δθ from the env's own last targets."""
+    state: dict[str, FingerGait] = {}
+
+    def act(obs: dict[str, np.ndarray], env: Any) -> np.ndarray:
+        if "gait" not in state:
+            state["gait"] = FingerGait(env.targets.copy(), axis=axis, hold=skill == "hold", seed=seed, dt=env.dt)
+        q_ref = state["gait"].next()
+        return np.clip((q_ref - env.targets) / env.cfg.action_scale, -1.0, 1.0)
+
+    return act
+
+
+def run_trials(
+    skill: str, obj: str, axis: str, controller: Controller, trials: int, seed: int, threads: int, seconds: float
+) -> dict[str, float]:
+    """``trials`` parallel episodes of ``seconds``; returns success/drop rates and mean rad/s."""
+    from sim.envs.inhand import InHandVecEnv
+
+    preset = "hold" if skill == "hold" else f"rotate_{axis}"
+    if preset not in SKILL_PRESETS[skill]:
+        raise ValueError(f"skill {skill!r} has no axis {axis!r}")
+    # One step past the horizon so no trial is cut by a time-out inside it.
+    cfg = sim_config(skill, obj, preset, trials, threads, seed, episode_s=seconds + 1.0)
+    env = InHandVecEnv(cfg)
+    obs = env.reset(seed=seed)
+    steps = round(seconds * cfg.control_hz)
+    alive = np.ones(trials, dtype=bool)
+    angle = np.zeros(trials)
+    best = np.full(trials, -np.inf)
+    held_s = np.full(trials, seconds)
+    for k in range(steps):
+        before = env.rotation.copy()
+        obs, _, dropped, _, _ = env.step(controller(obs, env))
+        newly = alive & dropped
+        angle = np.where(newly, before, np.where(alive, env.rotation, angle))
+        held_s = np.where(newly, k * env.dt, held_s)
+        alive &= ~dropped
+        best = np.where(alive, np.maximum(best, env.rotation), best)
+    env.close()
+    success = alive & (best >= 2 * math.pi) if skill == "rotate" else alive
+    rad_s = angle / np.maximum(held_s, env.dt)
+    return {
+        "success_rate": round(float(success.mean()), 4),
+        "drop_rate": round(float((~alive).mean()), 4),
+        "rad_per_s": round(float(rad_s.mean()), 4),
+        "successes": int(success.sum()),
+        "trials": trials,
+    }
+
+
+def run_eval(opts: EvalOptions, out: Path | None = None) -> dict[str, Any]:
+    """The whole table; writes the JSON to ``out`` (default: ``checkpoints/<skill>/eval.json``)."""
+    torch.set_num_threads(1)
+    t0 = time.time()
+    student, cfg = load_student(opts.skill, opts.root)
+    controllers: dict[str, Controller] = {"policy": student_controller(student)}
+    if opts.teacher and (skill_dir(opts.skill, opts.root) / "teacher.safetensors").is_file():
+        controllers["teacher"] = teacher_controller(load_teacher(opts.skill, opts.root))
+    if opts.baseline:
+        controllers["baseline"] = gait_controller(opts.skill, opts.axis, opts.seed)
+    result: dict[str, Any] = {}
+    for name, ctrl in controllers.items():
+        result[name] = {
+            obj: run_trials(opts.skill, obj, opts.axis, ctrl, opts.trials, opts.seed, opts.threads, opts.seconds)
+            for obj in opts.objects
+        }
+        result[name]["overall"] = _overall(result[name])
+    result["meta"] = {
+        "skill": opts.skill,
+        "axis": opts.axis,
+        "trials_per_object": opts.trials,
+        "seed": opts.seed,
+        "seconds": opts.seconds,
+        "success": "rotation >= 2*pi about the axis within the horizon, no drop"
+        if opts.skill == "rotate"
+        else "no drop within the horizon",
+        "checkpoint_id": cfg.checkpoint_id,
+        "domain_randomization": True,
+        "eval_wall_s": round(time.time() - t0, 1),
+        "command": f"dexmode eval copilot --skill {opts.skill} --axis {opts.axis} --trials {opts.trials} --json",
+    }
+    name = "eval.json" if opts.axis == "z+" or opts.skill == "hold" else f"eval_{opts.axis}.json"
+    path = out or skill_dir(opts.skill, opts.root or CHECKPOINT_ROOT) / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def _overall(per_obj: dict[str, dict[str, float]]) -> dict[str, float]:
+    vals = list(per_obj.values())
+    n = sum(v["trials"] for v in vals)
+    s = sum(v["successes"] for v in vals)
+    return {
+        "success_rate": round(s / max(n, 1), 4),
+        "drop_rate": round(sum(v["drop_rate"] * v["trials"] for v in vals) / max(n, 1), 4),
+        "rad_per_s": round(sum(v["rad_per_s"] * v["trials"] for v in vals) / max(n, 1), 4),
+        "successes": s,
+        "trials": n,
+    }
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """The paper's Table I layout: one row per object, ``k/n (p%)`` per method, with drop rate and rad/s."""
+    methods = [m for m in ("baseline", "teacher", "policy") if m in result]
+    label = {"baseline": "Gait baseline", "teacher": "Teacher (priv.)", "policy": "IMCopilot (student)"}
+    objs = [o for o in result[methods[0]] if o != "overall"] + ["overall"]
+    head = f"{'Object':<10}" + "".join(f" | {label[m]:^30}" for m in methods)
+    sub = f"{'':<10}" + "".join(f" | {'success':>12} {'drop':>6} {'rad/s':>9}" for _ in methods)
+    lines = [head, sub, "-" * len(head)]
+    for o in objs:
+        row = f"{o:<10}"
+        for m in methods:
+            r = result[m][o]
+            frac = f"{r['successes']:>3}/{r['trials']:<3}({100 * r['success_rate']:3.0f}%)"
+            row += f" | {frac} {100 * r['drop_rate']:5.0f}% {r['rad_per_s']:9.3f}"
+        lines.append(row)
+    meta = result.get("meta", {})
+    lines.append(f"skill={meta.get('skill')} axis={meta.get('axis')} checkpoint={meta.get('checkpoint_id')}")
+    return "\n".join(lines)

@@ -1,0 +1,162 @@
+"""``dexmode train copilot``: teacher (PPO) then student (latent distillation), exported to ``checkpoints/<skill>``.
+
+One command and a seed reproduce a checkpoint::
+
+    dexmode train copilot --skill rotate --object all --steps 20000000 --student-steps 2000000 --seed 0
+
+Metrics go to ``runs/copilot/<skill>/{teacher,student}.csv`` (+ TensorBoard); resume state is
+``runs/copilot/<skill>/*_state.pt``; every checkpoint also exports the small shipped files (a few hundred kB)
+so intermediate checkpoints can be committed while the run continues.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import save_file
+
+from services.copilot_server.checkpoint import CHECKPOINT_ROOT, ObsSpec, SkillConfig, file_digest, skill_dir
+from services.copilot_server.envs import EnvSpec, make_env
+from services.copilot_server.metrics import MetricsLog
+from services.copilot_server.student import StudentConfig, StudentTrainer
+from services.copilot_server.teacher import TeacherConfig, TeacherTrainer
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    skill: str = "rotate"
+    objects: str = "all"
+    teacher_steps: int = 20_000_000
+    student_steps: int = 2_000_000
+    phase: str = "both"
+    resume: bool = False
+    num_envs: int = 256
+    threads: int = 2
+    seed: int = 0
+    run_dir: Path | None = None
+    checkpoint_root: Path | None = None
+    teacher: TeacherConfig = TeacherConfig()
+    student: StudentConfig = StudentConfig()
+
+
+def _state_dict(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().contiguous().clone() for k, v in module.state_dict().items()}
+
+
+class Exporter:
+    """Writes the shipped files of a skill: weights, config.json (with the training record)."""
+
+    def __init__(self, opts: TrainOptions, spec: EnvSpec, started: float, prior_wall_s: float) -> None:
+        self.opts, self.spec, self.started, self.prior_wall_s = opts, spec, started, prior_wall_s
+        self.dir = skill_dir(opts.skill, opts.checkpoint_root or CHECKPOINT_ROOT)
+        self.record: dict[str, Any] = self._load_record()
+
+    def _load_record(self) -> dict[str, Any]:
+        path = self.dir / "config.json"
+        if self.opts.resume and path.is_file():
+            return dict(json.loads(path.read_text()).get("training", {}))
+        return {}
+
+    def wall_s(self) -> float:
+        return self.prior_wall_s + time.time() - self.started
+
+    def config(self, obs: ObsSpec, priv_dim: int, checkpoint_id: str) -> SkillConfig:
+        t, s = self.opts.teacher, self.opts.student
+        return SkillConfig(
+            skill=self.opts.skill,
+            axes=self.spec.axes,
+            control_hz=self.spec.control_hz,
+            action_scale=self.spec.action_scale,
+            joint_lower=self.spec.joint_lower,
+            joint_upper=self.spec.joint_upper,
+            obs=obs,
+            latent_dim=t.latent_dim,
+            priv_dim=priv_dim,
+            head_hidden=t.actor_hidden,
+            adapt_hidden=s.adapt_hidden,
+            encoder_hidden=t.encoder_hidden,
+            checkpoint_id=checkpoint_id,
+            training=self.record,
+        )
+
+    def export(self, name: str, module: torch.nn.Module, **record: Any) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        path = self.dir / f"{name}.safetensors"
+        save_file(_state_dict(module), str(path))
+        self.record.update(record)
+        self.record.update(
+            {
+                "command": f"dexmode train copilot --skill {self.opts.skill} --object {self.opts.objects} "
+                f"--steps {self.opts.teacher_steps} --student-steps {self.opts.student_steps} --seed {self.opts.seed}",
+                "seed": self.opts.seed,
+                "objects": list(self.spec.objects),
+                "num_envs": self.opts.num_envs,
+                "env_threads": self.opts.threads,
+                "wall_s": round(self.wall_s(), 1),
+                "env": self.spec.env_config,
+                "teacher_cfg": self.opts.teacher.to_json(),
+                "student_cfg": self.opts.student.to_json(),
+                "torch_threads": torch.get_num_threads(),
+            }
+        )
+        student = self.dir / "student.safetensors"
+        cid = f"{self.opts.skill}-{file_digest(student)}" if student.is_file() else f"{self.opts.skill}-teacher-only"
+        cfg = self.config(self.spec.obs, self.spec.priv_dim, cid)
+        (self.dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2) + "\n")
+
+
+def run(opts: TrainOptions) -> None:
+    """Train ``opts.skill`` (teacher, student or both) and export the shipped checkpoint."""
+    torch.set_num_threads(1)  # the env's worker threads own the cores; the MLPs are small
+    torch.manual_seed(opts.seed)
+    run_dir = opts.run_dir or REPO / "runs" / "copilot" / opts.skill
+    run_dir.mkdir(parents=True, exist_ok=True)
+    env, spec = make_env(opts.skill, opts.objects, opts.num_envs, opts.threads, opts.seed)
+    prior = 0.0
+    wall_file = run_dir / "wall_s.json"
+    if opts.resume and wall_file.is_file():
+        prior = float(json.loads(wall_file.read_text()).get("wall_s", 0.0))
+    started = time.time()
+    exporter = Exporter(opts, spec, started, prior)
+
+    def save_wall() -> None:
+        wall_file.write_text(json.dumps({"wall_s": exporter.wall_s()}))
+
+    teacher = TeacherTrainer(env, opts.teacher, run_dir)
+    if opts.resume or opts.phase == "student":
+        teacher.load()
+    if opts.phase in ("teacher", "both"):
+        log = MetricsLog(run_dir / "teacher.csv", prefix="teacher/")
+
+        def on_teacher(t: TeacherTrainer) -> None:
+            save_wall()
+            exporter.export(
+                "teacher", t.deterministic(), teacher_env_steps=t.env_steps, teacher_wall_s=exporter.wall_s()
+            )
+
+        teacher.learn(opts.teacher_steps, log, on_checkpoint=on_teacher)
+        log.close()
+    if opts.phase in ("student", "both") and opts.student_steps > 0:
+        student = StudentTrainer(env, teacher.deterministic(), opts.student, run_dir)
+        if opts.resume:
+            student.load()
+        slog = MetricsLog(run_dir / "student.csv", prefix="student/")
+
+        def on_student(s: StudentTrainer) -> None:
+            save_wall()
+            exporter.export("student", s.student, student_env_steps=s.env_steps, total_wall_s=exporter.wall_s())
+
+        student.learn(opts.student_steps, slog, on_checkpoint=on_student)
+        slog.close()
+    save_wall()
+
+
+def with_overrides(opts: TrainOptions, **kw: Any) -> TrainOptions:
+    return replace(opts, **kw)
