@@ -1,0 +1,82 @@
+"""Sim benchmarks (issue 3): physics real-time factor, render cost, in-hand env throughput."""
+
+from __future__ import annotations
+
+import time
+
+import mujoco
+import numpy as np
+
+
+def physics_rtf(seconds: float = 2.0) -> float:
+    """Sim seconds per wall second of the full robot in ``tabletop`` holding its home pose, one core."""
+    from sim.simulator import Simulator
+
+    sim = Simulator("tabletop")
+    n = round(seconds / sim.timestep)
+    t = time.perf_counter()
+    mujoco.mj_step(sim.model, sim.data, n)
+    return n * sim.timestep / (time.perf_counter() - t)
+
+
+def render_ms(size: int = 224, frames: int = 20) -> float:
+    """Milliseconds per ``size``² frame per camera (average over the four robot cameras)."""
+    from services.common import embodiment as emb
+    from sim.simulator import Simulator
+
+    sim = Simulator("tabletop")
+    sim.render(list(emb.CAMERAS), size, size)  # warm-up: context and renderer creation
+    t = time.perf_counter()
+    for _ in range(frames):
+        sim.render(list(emb.CAMERAS), size, size)
+    return 1e3 * (time.perf_counter() - t) / (frames * len(emb.CAMERAS))
+
+
+def inhand_steps_per_s(threads: int, num_envs: int = 64, steps: int = 40, obj: str = "tennis") -> float:
+    """Control steps per second of the in-hand env (all envs together), random actions."""
+    from sim.envs.config import InHandConfig
+    from sim.envs.inhand import InHandVecEnv
+
+    env = InHandVecEnv(InHandConfig(obj=obj, num_envs=num_envs, num_threads=threads))
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (steps, num_envs, env.num_actions))
+    env.step(acts[0])
+    t = time.perf_counter()
+    for a in acts:
+        env.step(a)
+    rate = steps * num_envs / (time.perf_counter() - t)
+    env.close()
+    return rate
+
+
+def raw_steps_per_s(num_envs: int = 64, steps: int = 40, obj: str = "tennis") -> float:
+    """The same models stepped by a bare ``mj_step(m, d, substeps)`` loop on one thread."""
+    from sim.envs.config import InHandConfig
+    from sim.envs.inhand import InHandVecEnv
+
+    env = InHandVecEnv(InHandConfig(obj=obj, num_envs=num_envs, num_threads=1))
+    env.reset(seed=0)
+    k = env.cfg.substeps
+    t = time.perf_counter()
+    for _ in range(steps):
+        for m, d in zip(env.models, env.datas, strict=True):
+            mujoco.mj_step(m, d, k)
+    rate = steps * num_envs / (time.perf_counter() - t)
+    env.close()
+    return rate
+
+
+def run(quick: bool = False) -> dict[str, object]:
+    """All figures of ``dexmode sim bench``."""
+    steps = 10 if quick else 40
+    one = inhand_steps_per_s(1, steps=steps)
+    raw = raw_steps_per_s(steps=steps)
+    return {
+        "physics_rtf": physics_rtf(0.5 if quick else 2.0),
+        "render_ms_224": render_ms(frames=3 if quick else 20),
+        "inhand_env_steps_per_s": {"1": one, "2": inhand_steps_per_s(2, steps=steps)},
+        "inhand_raw_steps_per_s": raw,
+        "inhand_env_vs_raw": one / raw,
+        "inhand_substeps": 10,
+    }

@@ -1,0 +1,46 @@
+"""Offscreen rendering (EGL by default), one reused ``mujoco.Renderer`` per image size."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from services.common import embodiment as emb
+
+
+class CameraRenderer:
+    """Renders named cameras of one model; shadows, reflections and anti-aliasing off by default.
+
+    Anti-aliasing is ``model.vis.quality.offsamples`` (the scenes set 0); shadows and reflections
+    are scene flags, switched per renderer.
+    """
+
+    def __init__(self, model: mujoco.MjModel, *, shadows: bool = False) -> None:
+        self.model = model
+        self.shadows = shadows
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+
+    def render(
+        self, data: mujoco.MjData, cameras: list[str] | tuple[str, ...], height: int, width: int
+    ) -> dict[str, np.ndarray]:
+        """``{camera: [height, width, 3] uint8}``; ``base`` is accepted as an alias of ``head_left``."""
+        r = self._renderer(height, width)
+        out = {}
+        for cam in cameras:
+            r.update_scene(data, camera=emb.CAMERA_ALIASES.get(cam, cam))
+            out[cam] = r.render().copy()
+        return out
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+
+    def _renderer(self, height: int, width: int) -> mujoco.Renderer:
+        key = (height, width)
+        if key not in self._renderers:
+            r = mujoco.Renderer(self.model, height, width)
+            r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.shadows
+            r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+            self._renderers[key] = r
+        return self._renderers[key]
