@@ -294,14 +294,26 @@ class AsyncVlaClient(_Base):
 
 
 def synthetic_observation(seed: int = 0, prompt: str = "pick up the cube", image_size: int = 224) -> Observation:
-    """A valid observation with random frames and small joint values, for pings, warm-up and benchmarks."""
+    """A valid observation for pings, warm-up, tests and benchmarks.
+
+    Frames are camera-like (a random colour gradient plus sensor noise), so JPEG sizes and codec times
+    resemble real ones; joints and sensors are small random values. The same seed gives the same frames.
+    """
     import numpy as np
 
     from services.common import embodiment as emb
 
     rng = np.random.default_rng(seed)
+    ramp = np.linspace(0.0, 1.0, image_size, dtype=np.float32)
+
+    def frame() -> np.ndarray:
+        lo, hi = rng.uniform(0, 255, 3), rng.uniform(0, 255, 3)
+        mix = (ramp[:, None, None] + ramp[None, :, None]) / 2  # [S, S, 1] diagonal gradient
+        img = lo + (hi - lo) * mix + rng.normal(0, 6, (image_size, image_size, 3))
+        return np.clip(img, 0, 255).astype(np.uint8)
+
     return Observation(
-        images={c: rng.integers(0, 256, (image_size, image_size, 3), dtype=np.uint8) for c in emb.VLA_CAMERAS},
+        images={c: frame() for c in emb.VLA_CAMERAS},
         prompt=prompt,
         state=rng.uniform(-0.5, 0.5, emb.STATE_DIM).astype(np.float32),
         force=rng.normal(0, 1, emb.FORCE_DIM).astype(np.float32),
