@@ -225,10 +225,14 @@ class InHandVecEnv:
     def _reset_chunk(self, envs: list[int]) -> None:
         for i in envs:
             m, d, rng = self.models[i], self.datas[i], self.rngs[i]
-            scale = self._randomize(i, m, d, rng)
-            rest = ih.rest_position(self.spec, scale)
             upright = 0.2 if self.spec.shape != "sphere" else None
-            q, _ = ih.sample_grasp(m, d, self.idx, self.grasp, rest, self.spec.radius * scale, rng, upright=upright)
+            for _ in range(4):  # a draw whose grasp never settles (e.g. small and slippery) is redrawn
+                scale = self._randomize(i, m, d, rng)
+                rest = ih.rest_position(self.spec, scale)
+                r = self.spec.radius * scale
+                q, ok = ih.sample_grasp(m, d, self.idx, self.grasp, rest, r, rng, upright=upright, attempts=4)
+                if ok:
+                    break
             self.targets[i] = q
             self.q_grasp[i] = q
             self.rest[i] = rest
