@@ -49,8 +49,9 @@ def resolve_objects(objects: str) -> tuple[str, ...]:
 REWARD_OVERRIDES: dict[str, dict[str, float]] = {
     # The integrated action turns exploration noise into a random walk of the targets, so the sim's default
     # pose_diff (−0.1·‖q − q_grasp‖², ≈ −0.27/step after 10 s of σ = 0.6 noise) outweighs the clipped rotation
-    # reward (≤ 0.5/step) and PPO learns to freeze. −0.02 keeps the fingers near the grasp without that.
-    "rotate": {"pose_diff": -0.02},
+    # reward (≤ 0.5/step) and PPO learns to freeze; even −0.02 still dominated the advantages in a first run.
+    # rot ×2 (≤ 1/step) makes turning the main signal; a drop (−10) still costs 10 steps of top-speed turning.
+    "rotate": {"rot": 2.0, "pose_diff": -0.01},
     "hold": {},
 }
 """Reward scales we settle on per skill, on top of the sim preset (``sim/envs/config.py``)."""

@@ -34,7 +34,7 @@ class TeacherConfig:
     latent_dim: int = 8
     init_std: float = 0.4
     learning_rate: float = 5e-4
-    num_learning_epochs: int = 4
+    num_learning_epochs: int = 5
     num_mini_batches: int = 4
     clip_param: float = 0.2
     gamma: float = 0.99

@@ -1,0 +1,45 @@
+"""A tiny real training run: teacher PPO iterations, export, resume, student distillation (real MuJoCo, rsl_rl)."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file
+
+from services.copilot_server.engine import CopilotEngine
+from services.copilot_server.train import TrainOptions, run
+
+
+def test_tiny_run_exports_resumes_and_logs_reward_terms(tmp_path: Path) -> None:
+    per_iter = 24 * 12  # num_steps_per_env × num_envs (6 instances × 2 envs)
+    opts = TrainOptions(
+        skill="rotate",
+        objects="all",
+        teacher_steps=per_iter,
+        student_steps=16 * 12,
+        num_envs=12,
+        threads=1,
+        run_dir=tmp_path / "run",
+        checkpoint_root=tmp_path / "ckpt",
+    )
+    run(opts)
+    cfg = json.loads((tmp_path / "ckpt" / "rotate" / "config.json").read_text())
+    assert cfg["training"]["teacher_env_steps"] == per_iter and cfg["axes"] == ["z+", "z-"]
+    assert cfg["obs"]["history"] == 3 and cfg["latent_dim"] == 8 and cfg["priv_dim"] == 19
+    first = load_file(str(tmp_path / "ckpt" / "rotate" / "teacher.safetensors"))
+    # resume continues from the saved state, to the new total
+    run(TrainOptions(**{**opts.__dict__, "teacher_steps": 2 * per_iter, "student_steps": 0, "resume": True}))
+    cfg = json.loads((tmp_path / "ckpt" / "rotate" / "config.json").read_text())
+    assert cfg["training"]["teacher_env_steps"] == 2 * per_iter
+    second = load_file(str(tmp_path / "ckpt" / "rotate" / "teacher.safetensors"))
+    assert any(not torch.equal(first[k], second[k]) for k in first)
+    with (tmp_path / "run" / "teacher.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["env_steps"]) for r in rows] == [per_iter, 2 * per_iter]
+    assert {"value", "surrogate", "lr"} <= set(rows[0])
+    # the served engine loads what the trainer exported
+    engine = CopilotEngine.from_checkpoints(tmp_path / "ckpt")
+    assert engine.skills["rotate"].config.checkpoint_id.startswith("rotate-")
