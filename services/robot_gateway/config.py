@@ -85,6 +85,8 @@ class EpisodeSpec:
         object.__setattr__(self, "axis", self.axis or spec.axis)
         if self.copilot_hand is not None and self.copilot_hand not in emb.SIDES:
             raise ValidationError("copilot_hand", f"expected one of {list(emb.SIDES)}, got {self.copilot_hand!r}")
+        if self.needs_vla and not self.instruction.strip():
+            raise ValidationError("instruction", f"a {self.mode} episode needs an instruction for the VLA")
         if self.skill not in SKILLS:
             raise ValidationError("skill", f"expected one of {list(SKILLS)}, got {self.skill!r}")
 

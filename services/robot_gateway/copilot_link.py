@@ -114,6 +114,6 @@ class CopilotLink:
                 self.up = False
                 if not reported_down:
                     reported_down = True
-                    err = f"{type(exc).__name__}: {exc}"[:300]
+                    err = f"{type(exc).__name__}: {exc}"[:300].splitlines()[0]
                     self.events.append(("copilot_lost", {"side": self.side, "error": err}))
                 self._stop.wait(self.retry_s)

@@ -153,7 +153,7 @@ class GatewayCore:
         self.estop_event.set()
         loop = self.active()
         if loop is not None:
-            loop.emit("estop", reason=reason)
+            loop.post_event("estop", reason=reason)
         return {"estop": True}
 
     def reset_estop(self) -> dict[str, Any]:
@@ -161,7 +161,7 @@ class GatewayCore:
         self.estop_event.clear()
         loop = self.active()
         if loop is not None and was:
-            loop.emit("estop_reset")
+            loop.post_event("estop_reset")
         return {"estop": False}
 
     def teleop_command(self, seq: int, arm: Any, hand: Any, body: Any, pedals: Pedals | None) -> None:

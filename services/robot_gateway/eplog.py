@@ -50,20 +50,38 @@ class RedisSink:
                                     seed=spec.seed, extra=extra)  # fmt: skip
         self.quality = jpeg_quality
         self._sim_time = 0.0
+        self.errors = 0
+        self._last_error_log = 0.0
+
+    def _failed(self, what: str, exc: Exception) -> None:
+        """A record the log refused: count it and say so (rate-limited); never stop the robot for it."""
+        self.errors += 1
+        if time.monotonic() - self._last_error_log > 1.0:
+            self._last_error_log = time.monotonic()
+            log.error("episode log refused a %s (%d so far): %s", what, self.errors, exc)
 
     def frame(self, rec: TickRecord) -> None:
         self._sim_time = rec.sim_time
-        self.writer.append_frame(Frame(
-            rec.step, rec.state, rec.command, rec.force, rec.tactile, rec.vla_action, rec.hand_sources,  # type: ignore[arg-type]
-            rec.trigger, rec.sim_time, rec.wall_time,
-        ))  # fmt: skip
+        try:
+            self.writer.append_frame(Frame(
+                rec.step, rec.state, rec.command, rec.force, rec.tactile, rec.vla_action, rec.hand_sources,  # type: ignore[arg-type]
+                rec.trigger, rec.sim_time, rec.wall_time,
+            ))  # fmt: skip
+        except Exception as exc:
+            self._failed("frame", exc)
 
     def event(self, kind: str, step: int, fields: dict[str, Any]) -> None:
         kind, payload = log_kind(kind, fields)
-        self.writer.append_event(Event(kind, step, payload, time.time(), self._sim_time))
+        try:
+            self.writer.append_event(Event(kind, step, payload, time.time(), self._sim_time))
+        except Exception as exc:
+            self._failed("event", exc)
 
     def image(self, step: int, camera: str, rgb: np.ndarray, sim_time: float) -> None:
-        self.writer.append_image(ImageRecord.from_rgb(camera, step, rgb, self.quality, time.time()))
+        try:
+            self.writer.append_image(ImageRecord.from_rgb(camera, step, rgb, self.quality, time.time()))
+        except Exception as exc:
+            self._failed("image", exc)
 
     def close(self) -> None:
         try:

@@ -13,6 +13,7 @@ import logging
 import threading
 import time
 import traceback
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -81,6 +82,7 @@ class ControlLoop:
         self._last_sent = np.zeros(emb.STATE_DIM, dtype=np.float32)
         self._last_state: RobotState | None = None
         self._stop = threading.Event()
+        self._posted: deque[tuple[str, dict[str, Any]]] = deque()
         self._image_every = max(1, round(clock.control_hz / cfg.image_hz)) if cfg.image_hz > 0 else 0
         self._copilot_every = max(1, round(clock.control_hz / deps.copilot_hz))
         self._thread = threading.Thread(target=self._run, name=f"loop-{episode_id}", daemon=True)
@@ -106,9 +108,13 @@ class ControlLoop:
         return self.status in ("pending", "running")
 
     def emit(self, kind: str, **fields: Any) -> None:
-        """Log an event at the current step."""
+        """Log an event at the current step (loop thread only)."""
         self.stats.count_event(kind)
         self.d.sink.event(kind, self.step, fields)
+
+    def post_event(self, kind: str, **fields: Any) -> None:
+        """Log an event from another thread: the loop writes it at the start of its next tick."""
+        self._posted.append((kind, fields))
 
     def _run(self) -> None:
         try:
@@ -141,6 +147,9 @@ class ControlLoop:
         self.pacer.start()
 
     def _end(self) -> None:
+        while self._posted:
+            kind, fields = self._posted.popleft()
+            self.emit(kind, **fields)
         for side in list(self._links):
             self._release(side)
         if self.scheduler is not None:
@@ -158,6 +167,9 @@ class ControlLoop:
     def _tick(self) -> None:
         t0 = time.perf_counter()
         backend, step = self.d.backend, self.step
+        while self._posted:
+            kind, fields = self._posted.popleft()
+            self.emit(kind, **fields)
         with self.d.backend_lock:
             state = backend.read_state()
             images = self._maybe_request(state, step)

@@ -42,6 +42,14 @@ class SchedulerStats:
     latencies_ms: deque[float] = field(default_factory=lambda: deque(maxlen=512))
 
 
+def describe(exc: BaseException) -> str:
+    """One line for the log: the gRPC status and details when there are some."""
+    code, details = getattr(exc, "code", None), getattr(exc, "details", None)
+    if callable(code) and callable(details):
+        return f"{code().name}: {details()}"[:300]
+    return f"{type(exc).__name__}: {exc}"[:300]
+
+
 class ChunkScheduler:
     """Requests chunks on a worker thread and hands them to the loop.
 
@@ -151,5 +159,5 @@ class ChunkScheduler:
                 chunk: ActionChunk | None = self._infer(obs)
                 err = ""
             except Exception as exc:  # any failure degrades to hold; the loop logs it
-                chunk, err = None, f"{type(exc).__name__}: {exc}"[:500]
+                chunk, err = None, describe(exc)
             self._results.put(_Result(chunk, step, time.perf_counter() - t0, err))

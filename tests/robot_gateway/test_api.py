@@ -24,7 +24,7 @@ def client():
 
 
 def post(c: TestClient, **body):
-    return c.post("/v1/episodes", json={"task": "tabletop_pick", **body})
+    return c.post("/v1/episodes", json={"task": "tabletop_pick", "instruction": "pick up the cube", **body})
 
 
 def test_episode_lifecycle_and_409(client: TestClient) -> None:
@@ -64,10 +64,13 @@ def test_estop_refuses_new_episodes_until_reset(client: TestClient) -> None:
         ({"task": "tabletop_pick", "policy": {"copilot_hand": "middle"}}, 422, "copilot_hand"),
         ({"task": "tabletop_pick", "policy": {"axis": "q"}}, 422, "axis"),
         ({"instruction": "no task"}, 422, "task"),
+        ({"task": "tabletop_pick", "instruction": ""}, 422, "instruction"),
         ([1, 2, 3], 422, "body"),
     ],
 )
 def test_bad_input_is_4xx_with_a_clear_body(client: TestClient, body, status: int, needle: str) -> None:
+    if isinstance(body, dict) and "instruction" not in body:
+        body = {**body, "instruction": "pick up the cube"}
     r = client.post("/v1/episodes", json=body)
     assert r.status_code == status, r.text
     problem = r.json()

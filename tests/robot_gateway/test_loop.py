@@ -26,12 +26,16 @@ def run_loop(spec: EpisodeSpec, policy=None, copilot=None, clock="realtime", lat
     return loop, backend, sink
 
 
+def spec(task: str = "tabletop_pick", **kw) -> EpisodeSpec:
+    return EpisodeSpec(task, "pick up the cube", **kw)
+
+
 def kinds(sink: MemorySink) -> list[str]:
     return [k for k, _, _ in sink.events]
 
 
 def test_frames_are_the_ticks_that_ran_and_what_the_backend_received(policy: ScriptedPolicy) -> None:
-    loop, backend, sink = run_loop(EpisodeSpec("tabletop_pick", max_steps=60), policy)
+    loop, backend, sink = run_loop(spec(max_steps=60), policy)
     assert loop.join(10) and loop.status == "completed"
     steps = [f.step for f in sink.frames]
     assert steps == list(range(60))
@@ -44,23 +48,21 @@ def test_frames_are_the_ticks_that_ran_and_what_the_backend_received(policy: Scr
 
 def test_lockstep_places_chunks_latency_ticks_ahead() -> None:
     pol = ScriptedPolicy(latency_s=0.05)  # 50 ms = 2.5 ticks -> 3 ticks when measured
-    loop, _, sink = run_loop(EpisodeSpec("tabletop_pick", max_steps=120, chunk_threshold=10), pol, clock="lockstep")
+    loop, _, sink = run_loop(spec(max_steps=120, chunk_threshold=10), pol, clock="lockstep")
     assert loop.join(30)
     chunks = [f for k, _, f in sink.events if k == "chunk"]
     assert chunks and all(c["arrival"] - c["obs_step"] == 3 for c in chunks)
     first = chunks[0]["arrival"]
     assert all(f.hand_sources == ("hold", "hold") for f in list(sink.frames)[:first])
     assert sink.frames[first].hand_sources == ("vla", "vla")
-    loop2, _, sink2 = run_loop(
-        EpisodeSpec("tabletop_pick", max_steps=80), ScriptedPolicy(), clock="lockstep", latency_ticks=5
-    )
+    loop2, _, sink2 = run_loop(spec(max_steps=80), ScriptedPolicy(), clock="lockstep", latency_ticks=5)
     assert loop2.join(30)
     assert all(f["arrival"] - f["obs_step"] == 5 for k, _, f in sink2.events if k == "chunk")
 
 
 def test_dead_vla_holds_within_one_tick_and_resumes() -> None:
     pol = ScriptedPolicy()
-    loop, backend, sink = run_loop(EpisodeSpec("tabletop_pick", max_steps=100_000, chunk_threshold=49), pol)
+    loop, backend, sink = run_loop(spec(max_steps=100_000, chunk_threshold=49), pol)
     wait_until(lambda: loop.step > 20)
     pol.down = True
     wait_until(lambda: "vla_lost" in kinds(sink))
@@ -79,8 +81,7 @@ def test_dead_vla_holds_within_one_tick_and_resumes() -> None:
 
 def test_trigger_engages_copilot_for_the_configured_hand_and_copilot_outage_holds() -> None:
     pol, cop = ScriptedPolicy(trigger_from=40), ScriptedCopilot()
-    spec = EpisodeSpec("tabletop_pick_left", max_steps=100_000, chunk_threshold=49)
-    loop, backend, sink = run_loop(spec, pol, cop)
+    loop, backend, sink = run_loop(spec("tabletop_pick_left", max_steps=100_000, chunk_threshold=49), pol, cop)
     wait_until(lambda: any(f.hand_sources == ("copilot", "vla") for f in list(sink.frames)), timeout=10)
     engage = next((s, f) for k, s, f in sink.events if k == "copilot_engage")
     assert engage[1]["side"] == "left" and engage[1]["skill"] == "hold" and engage[0] >= 40
@@ -101,7 +102,7 @@ def test_trigger_engages_copilot_for_the_configured_hand_and_copilot_outage_hold
 
 
 def test_estop_holds_until_reset(policy: ScriptedPolicy) -> None:
-    loop, backend, sink = run_loop(EpisodeSpec("tabletop_pick", max_steps=100_000), policy)
+    loop, backend, sink = run_loop(spec(max_steps=100_000), policy)
     wait_until(lambda: loop.step > 10)
     loop.d.estop.set()
     s0 = loop.step + 1

@@ -33,10 +33,12 @@ class ReferenceDriver:
         backend: the simulated robot; its ``send_command`` advances one control period.
         address: ``unix:/path`` or ``tcp:host:port``.
         watchdog_s: with no command for this long, keep holding the last target (and say so once).
+        record: append every received target (raw float32 ``[63]``) to this file, for tests.
     """
 
-    def __init__(self, backend: RobotBackend, address: str, watchdog_s: float = 0.2) -> None:
+    def __init__(self, backend: RobotBackend, address: str, watchdog_s: float = 0.2, record: str = "") -> None:
         self.backend, self.address, self.watchdog_s = backend, address, watchdog_s
+        self._record = open(record, "ab", buffering=0) if record else None  # noqa: SIM115  (lives with the driver)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._target: np.ndarray | None = None
@@ -119,6 +121,8 @@ class ReferenceDriver:
             with self._lock:
                 self._target = sent
                 self.received += 1
+            if self._record is not None:
+                self._record.write(p.f32(target))
             late = time.time() > float(req.get("deadline", float("inf")))
             return {"sent": p.f32(sent), "late": late}
         if op == "render":
@@ -138,12 +142,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--listen", default="unix:/tmp/dexmode-robot.sock")
     ap.add_argument("--robot", default="mujoco", help="backend simulated behind the protocol (mujoco | null)")
     ap.add_argument("--scene", default="tabletop")
+    ap.add_argument("--record", default="", help="append every received target (raw float32 [63]) to this file")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s driver %(levelname)s %(message)s")
     opts: dict[str, Any] = {"clock": "lockstep"}
     if args.robot == "mujoco":
         opts["scene"] = args.scene
-    ReferenceDriver(make_backend(args.robot, **opts), args.listen).serve_forever()
+    ReferenceDriver(make_backend(args.robot, **opts), args.listen, record=args.record).serve_forever()
 
 
 if __name__ == "__main__":

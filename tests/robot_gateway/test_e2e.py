@@ -1,0 +1,202 @@
+"""End to end with real processes on loopback and real Redis (issue 7, "what must be shown").
+
+VLA server (a tiny checkpoint whose trigger head is biased so c = 1), copilot server, the
+reference driver (the robot behind the driver protocol, in its own process, recording every
+target it receives) and the gateway process, driven through REST; the episode is read back
+from Redis.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from services.common import embodiment as emb
+from services.common.episode_log.reader import EpisodeReader
+
+from . import procs
+from .conftest import REDIS_URL, free_port, wait_until
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def make_trigger_checkpoint(out: Path) -> Path:
+    """``tiny`` with a zero velocity head and trigger bias -20: every chunk has c = noise + 20 (> 0.5)."""
+    import torch
+
+    from services.vla_server.model import build_model, save_checkpoint
+
+    torch.set_num_threads(1)
+    model = build_model("tiny")
+    with torch.no_grad():
+        model.action_out_proj.weight.zero_()
+        model.action_out_proj.bias.zero_()
+        model.action_out_proj.bias[emb.TRIGGER] = -20.0  # x0 = eps - mean(v): trigger = eps + 20
+    return save_checkpoint(model, out, extra={"purpose": "robot gateway trigger-path test"})
+
+
+class System:
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.vla_port, self.cop_port, self.port, self.grpc_port = (free_port() for _ in range(4))
+        self.ckpt = make_trigger_checkpoint(tmp / "ckpt")
+        self.record = tmp / "received.f32"
+        self.driver_addr = f"unix:{tmp}/robot.sock"
+        self.vla = procs.vla_server(self.vla_port, self.ckpt, tmp)
+        self.copilot = procs.copilot_server(self.cop_port, tmp)
+        self.driver = procs.reference_driver(self.driver_addr, self.record, tmp)
+        self.gw = procs.gateway(self.port, self.grpc_port, self.driver_addr, f"127.0.0.1:{self.vla_port}",
+                                f"127.0.0.1:{self.cop_port}", REDIS_URL, tmp)  # fmt: skip
+        self.http = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=10)
+
+    def start(self) -> None:
+        for p in (self.vla, self.copilot, self.driver):
+            p.start()
+        procs.wait_grpc_serving(f"127.0.0.1:{self.vla_port}", self.vla)
+        self.gw.start()
+        procs.wait_http_ready(f"http://127.0.0.1:{self.port}/readyz", self.gw)
+        self.copilot_ok = True
+        try:
+            procs.wait_grpc_serving(f"127.0.0.1:{self.cop_port}", self.copilot, timeout=60)
+        except (RuntimeError, TimeoutError):
+            self.copilot_ok = False
+
+    def stop(self) -> None:
+        self.http.close()
+        for p in (self.gw, self.driver, self.copilot, self.vla):
+            p.stop()
+
+    def received(self) -> np.ndarray:
+        if not self.record.exists():
+            return np.zeros((0, emb.STATE_DIM), dtype=np.float32)
+        return np.fromfile(self.record, dtype="<f4").reshape(-1, emb.STATE_DIM)
+
+    def episode(self, **body) -> str:
+        r = self.http.post("/v1/episodes", json={"max_steps": 100_000, "instruction": "pick up the cube", **body})
+        assert r.status_code == 201, r.text
+        return r.json()["id"]
+
+    def step(self, eid: str) -> int:
+        return self.http.get(f"/v1/episodes/{eid}").json()["step"]
+
+    def stop_episode(self, eid: str) -> dict:
+        r = self.http.post(f"/v1/episodes/{eid}/stop")
+        assert r.status_code == 200, r.text
+        return r.json()
+
+
+@pytest.fixture(scope="module")
+def system(tmp_path_factory):
+    s = System(tmp_path_factory.mktemp("e2e"))
+    try:
+        s.start()
+        yield s
+    finally:
+        s.stop()
+
+
+def read(eid: str):
+    with EpisodeReader(REDIS_URL) as r:
+        return list(r.frames(eid)), r.events(eid)
+
+
+def faults(events, what: str):
+    return [e for e in events if e.kind == "fault" and e.payload.get("what") == what]
+
+
+def test_frames_are_exactly_the_ticks_that_ran_and_what_the_robot_received(system: System) -> None:
+    before = len(system.received())
+    eid = system.episode(task="idle", instruction="stay still")
+    wait_until(lambda: system.step(eid) >= 60, timeout=30)
+    snap = system.stop_episode(eid)
+    frames, events = read(eid)
+    assert [f.step for f in frames] == list(range(snap["step"]))
+    got = system.received()[before:]
+    assert len(got) == len(frames)
+    assert np.array_equal(np.stack([f.action[: emb.STATE_DIM] for f in frames]), got)
+    assert events[0].kind == "start" and events[-1].kind == "stop"
+    assert any(e.kind == "chunk_received" for e in events)
+    assert {f.hand_source for f in frames[-10:]} == {("vla", "vla")}
+
+
+def test_kill9_vla_holds_within_one_tick_and_resumes_after_restart(system: System) -> None:
+    eid = system.episode(task="idle", policy={"chunk_threshold": 49})
+    wait_until(lambda: system.step(eid) >= 30, timeout=30)
+    t_kill = time.time()
+    system.vla.kill9()
+    time.sleep(1.0)
+    system.vla.start()
+    procs.wait_grpc_serving(f"127.0.0.1:{system.vla_port}", system.vla)
+    wait_until(lambda: system.http.get(f"/v1/episodes/{eid}").json()["metrics"]["events"].get("vla_restored"), 40)
+    time.sleep(0.5)
+    system.stop_episode(eid)
+    frames, events = read(eid)
+    lost, back = faults(events, "vla_lost")[0], faults(events, "vla_restored")[0]
+    held = [f for f in frames if lost.step <= f.step < back.step]
+    assert held and all(f.hand_source == ("hold", "hold") for f in held)
+    assert all(np.array_equal(f.action[:63], held[0].action[:63]) for f in held)  # the last command, not a stale chunk
+    first_hold = next(f for f in frames if f.wall_time > t_kill and f.hand_source == ("hold", "hold"))
+    assert first_hold.wall_time - t_kill < 0.25  # the in-flight request fails at once: hold on the next tick
+    assert frames[-1].hand_source == ("vla", "vla")
+
+
+def test_trigger_engages_copilot_for_the_configured_hand(system: System) -> None:
+    if not system.copilot_ok:
+        pytest.skip(f"copilot server did not start:\n{system.copilot.tail(800)}")
+    before = len(system.received())
+    eid = system.episode(task="tabletop_pick", policy={"skill": "hold"})
+    wait_until(lambda: system.http.get(f"/v1/episodes/{eid}").json()["metrics"]["copilot_ticks"] > 40, timeout=40)
+    system.stop_episode(eid)
+    frames, events = read(eid)
+    engage = next(e for e in events if e.kind == "copilot_engage")
+    assert engage.payload["side"] == "right" and engage.payload["by"] == "trigger"
+    after = [f for f in frames if f.step > engage.step + 5]
+    assert after and all(f.hand_source[1] == "copilot" and f.trigger == 1.0 for f in after)
+    got = system.received()[before:]
+    rh = np.stack([got[f.step][emb.RIGHT_HAND] for f in after])
+    assert np.array_equal(rh, np.stack([f.action[emb.RIGHT_HAND] for f in after]))  # copilot targets reached the robot
+
+
+def test_kill9_copilot_while_engaged_holds_the_hand_and_resumes(system: System) -> None:
+    if not system.copilot_ok:
+        pytest.skip("copilot server did not start")
+    eid = system.episode(task="tabletop_pick")
+    wait_until(lambda: system.http.get(f"/v1/episodes/{eid}").json()["metrics"]["copilot_ticks"] > 20, timeout=40)
+    system.copilot.kill9()
+    time.sleep(0.5)
+    system.copilot.start()
+    procs.wait_grpc_serving(f"127.0.0.1:{system.cop_port}", system.copilot)
+    wait_until(lambda: system.http.get(f"/v1/episodes/{eid}").json()["metrics"]["events"].get("copilot_up", 0) >= 2, 40)
+    time.sleep(0.3)
+    system.stop_episode(eid)
+    frames, events = read(eid)
+    lost = faults(events, "copilot_lost")[0]
+    back = faults(events, "copilot_up")[-1]
+    held = [f for f in frames if lost.step < f.step < back.step]
+    assert held and all(f.hand_source[1] == "hold" for f in held)
+    assert frames[-1].hand_source[1] == "copilot"
+
+
+def test_estop_holds_and_refuses_until_reset_and_rest_errors(system: System) -> None:
+    eid = system.episode(task="idle")
+    wait_until(lambda: system.step(eid) >= 20, timeout=30)
+    assert system.http.post("/v1/episodes", json={"task": "idle", "instruction": "x"}).status_code == 409
+    assert system.http.post("/v1/episodes", json={"task": "nope", "instruction": "x"}).status_code == 422
+    system.http.post("/v1/estop", json={"reason": "test"})
+    s0 = system.step(eid)
+    wait_until(lambda: system.step(eid) >= s0 + 25, timeout=30)
+    system.http.post("/v1/estop/reset")
+    s1 = system.step(eid)
+    wait_until(lambda: system.step(eid) >= s1 + 25, timeout=30)
+    system.stop_episode(eid)
+    frames, events = read(eid)
+    stop_at = next(e.step for e in events if e.kind == "estop")
+    reset_at = next(e.step for e in events if e.kind == "estop_reset")
+    held = [f for f in frames if stop_at < f.step < reset_at]
+    assert held and all(f.hand_source == ("hold", "hold") for f in held)
+    assert all(np.array_equal(f.action[:63], held[0].action[:63]) for f in held)
+    assert frames[-1].hand_source == ("vla", "vla")
