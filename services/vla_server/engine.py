@@ -339,7 +339,13 @@ class VlaEngine:
                     break
                 batch.append(nxt)
             QUEUE_DEPTH.dec(len(batch))
-            await self._run_batch(batch, loop)
+            try:
+                await self._run_batch(batch, loop)
+            except Exception as exc:  # never let one bad batch kill the loop that every request waits on
+                log.exception("batch failed")
+                for item in batch:
+                    if item.future is not None and not item.future.done():
+                        item.future.set_exception(exc)
 
     async def _run_batch(self, batch: list[_Pending], loop: asyncio.AbstractEventLoop) -> None:
         now = time.monotonic()
