@@ -1,8 +1,8 @@
 """End to end with real processes on loopback and real Redis (issue 7, "what must be shown").
 
 VLA server (a tiny checkpoint whose trigger head is biased so c = 1), copilot server, the
-reference driver (the robot behind the driver protocol, in its own process, recording every
-target it receives) and the gateway process, driven through REST; the episode is read back
+reference driver (the MuJoCo robot behind the driver protocol, in its own process, recording
+every target it receives) and the gateway process, driven through REST; the episode is read back
 from Redis.
 """
 
@@ -48,7 +48,7 @@ class System:
         self.driver_addr = f"unix:{tmp}/robot.sock"
         self.vla = procs.vla_server(self.vla_port, self.ckpt, tmp)
         self.copilot = procs.copilot_server(self.cop_port, tmp)
-        self.driver = procs.reference_driver(self.driver_addr, self.record, tmp)
+        self.driver = procs.reference_driver(self.driver_addr, self.record, tmp, robot="mujoco")
         self.gw = procs.gateway(self.port, self.grpc_port, self.driver_addr, f"127.0.0.1:{self.vla_port}",
                                 f"127.0.0.1:{self.cop_port}", REDIS_URL, tmp)  # fmt: skip
         self.http = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=10)

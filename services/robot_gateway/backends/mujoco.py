@@ -1,0 +1,101 @@
+"""``mujoco``: the simulated robot (``sim.Simulator``) behind the robot interface, with a clock.
+
+Clock modes (``ClockSpec.mode``):
+    realtime (default): the loop sleeps to each tick's wall-clock deadline, so sim time follows
+        wall time and inference latency costs ticks exactly as it would on the robot.
+    lockstep: no sleeping; the loop waits for each chunk and places it ``ceil(latency / dt)``
+        ticks after its observation (or a fixed ``lockstep_latency_ticks``), so evaluation is
+        faster than real time and, with a fixed latency, deterministic.
+One ``send_command`` advances the physics by one control period (``substeps`` physics steps).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import mujoco
+import numpy as np
+
+from services.common import embodiment as emb
+from services.robot_gateway.backends.base import ClockSpec, JointLimits, RobotBackend, RobotState
+from services.robot_gateway.backends.registry import register_backend
+
+
+def model_limits(model: mujoco.MjModel, max_delta: float) -> JointLimits:
+    """Position limits ``[63]`` from the actuators' control ranges (what the sim clips to); 0 for absent joints."""
+    lower = np.zeros(emb.STATE_DIM, dtype=np.float32)
+    upper = np.zeros(emb.STATE_DIM, dtype=np.float32)
+    for i, name in enumerate(emb.JOINT_NAMES):
+        a = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+        if a >= 0:
+            lower[i], upper[i] = model.actuator_ctrlrange[a]
+    return JointLimits(lower, upper, np.full(emb.STATE_DIM, max_delta, dtype=np.float32))
+
+
+@register_backend("mujoco")
+class MujocoBackend(RobotBackend):
+    """The sim robot.
+
+    Args:
+        scene: a registered sim scene (``tabletop``, ``inhand/...``).
+        clock: ``realtime`` | ``lockstep``.
+        control_hz: control rate; the physics runs ``round(1 / (control_hz * timestep))`` steps per tick.
+        max_delta: per-tick delta limit (rad).
+        lockstep_latency_ticks: fixed chunk latency in lockstep (None: measured).
+    """
+
+    name = "mujoco"
+
+    def __init__(self, scene: str = "tabletop", clock: str = "realtime", control_hz: float = emb.CONTROL_HZ,
+                 max_delta: float = 0.05, lockstep_latency_ticks: int | None = None) -> None:  # fmt: skip
+        if clock not in ("realtime", "lockstep"):
+            raise ValueError(f"mujoco clock must be 'realtime' or 'lockstep', got {clock!r}")
+        self.scene, self.max_delta = scene, max_delta
+        self.clock = ClockSpec(mode=clock, control_hz=control_hz, lockstep_latency_ticks=lockstep_latency_ticks)
+        self.sim = None
+        self.substeps = 0
+        self._limits: JointLimits | None = None
+        self._connected = False
+
+    def connect(self) -> None:
+        if self._connected:
+            return
+        from sim.simulator import Simulator
+
+        self.sim = Simulator(self.scene)
+        self.substeps = max(1, round(1.0 / (self.clock.control_hz * self.sim.timestep)))
+        self._limits = model_limits(self.sim.model, self.max_delta)
+        self._connected = True
+
+    def disconnect(self) -> None:
+        if self.sim is not None:
+            self.sim.close()
+        self.sim, self._connected = None, False
+
+    def _state(self) -> RobotState:
+        s = self.sim.state()  # type: ignore[union-attr]
+        return RobotState(s.qpos, s.qvel, s.force, s.tactile, s.time)
+
+    def reset(self, seed: int = 0) -> RobotState:
+        self.sim.reset(seed)  # type: ignore[union-attr]
+        return self._state()
+
+    def read_state(self) -> RobotState:
+        return self._state()
+
+    def send_command(self, target: np.ndarray) -> np.ndarray:
+        lim = self.limits()
+        sent = np.clip(np.asarray(target, dtype=np.float32), lim.lower, lim.upper)
+        self.sim.step(sent, self.substeps)  # type: ignore[union-attr]
+        return sent
+
+    def limits(self) -> JointLimits:
+        if self._limits is None:
+            raise RuntimeError("mujoco backend not connected")
+        return self._limits
+
+    def render(self, cameras: Sequence[str], height: int, width: int) -> Mapping[str, np.ndarray]:
+        return self.sim.render(list(cameras), height, width)  # type: ignore[union-attr]
+
+    def info(self) -> dict[str, object]:
+        return {**super().info(), "scene": self.scene, "substeps": self.substeps}

@@ -1,0 +1,76 @@
+"""Every registered backend behind the one interface; the driver protocol with a real driver process."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from services.common import embodiment as emb
+from services.common.errors import NotFoundError, UnavailableError
+from services.robot_gateway.backends import backend_names, make_backend
+from services.robot_gateway.backends.hardware import HardwareBackend
+
+OPTIONS = {
+    "null": {"clock": "lockstep"},
+    "mujoco": {"scene": "tabletop", "clock": "lockstep"},
+    "hardware": {"spawn": "null"},  # the reference driver in its own process
+}
+
+
+def test_registry_knows_every_backend_and_suggests_on_typo() -> None:
+    assert set(backend_names()) >= {"null", "mujoco", "hardware"}
+    with pytest.raises(NotFoundError, match="did you mean"):
+        make_backend("mujuco")
+
+
+@pytest.mark.parametrize("name", sorted(OPTIONS))
+def test_backend_contract(name: str) -> None:
+    with make_backend(name, **OPTIONS[name]) as b:
+        lim = b.limits()
+        st = b.reset(seed=3)
+        assert st.qpos.shape == (emb.STATE_DIM,) and st.force.shape == (emb.FORCE_DIM,)
+        assert st.tactile.shape == (emb.TACTILE_DIM,)
+        wild = st.qpos + 10.0  # far past every limit: the backend clips and says what it sent
+        sent = b.send_command(wild)
+        assert sent.shape == (emb.STATE_DIM,) and (sent <= lim.upper).all() and (sent >= lim.lower).all()
+        frames = b.render(["head_left", "wrist_right"], 32, 48)
+        assert {k: v.shape for k, v in frames.items()} == {"head_left": (32, 48, 3), "wrist_right": (32, 48, 3)}
+        assert b.info()["backend"] == name
+    assert not b.connected
+
+
+def test_mujoco_is_deterministic_under_a_seed_and_advances_one_control_period() -> None:
+    runs = []
+    for _ in range(2):
+        with make_backend("mujoco", clock="lockstep") as b:
+            st = b.reset(seed=7)
+            for _ in range(5):
+                b.send_command(st.qpos + 0.01)
+            runs.append(b.read_state())
+            assert np.isclose(runs[-1].time, 5 * b.clock.dt)
+    assert np.array_equal(runs[0].qpos, runs[1].qpos)
+
+
+def test_hardware_tracks_targets_through_the_driver_in_wall_time() -> None:
+    b = HardwareBackend(spawn="mujoco")
+    with b:
+        assert b.clock.mode == "wall" and b.hello["robot"] == "reference:mujoco"
+        st = b.reset(seed=0)
+        target = st.qpos.copy()
+        target[emb.joint_index("left_elbow")] -= 0.2
+        t_end = time.monotonic() + 1.5  # the robot runs on its own clock: commands only set targets
+        while time.monotonic() < t_end:
+            b.send_command(target)
+            time.sleep(0.02)
+        moved = b.read_state().qpos[emb.joint_index("left_elbow")] - st.qpos[emb.joint_index("left_elbow")]
+        assert moved < -0.1
+        assert b.read_state().time > 1.0
+        assert b.deadline_misses <= 5
+
+
+def test_hardware_without_a_driver_is_unavailable(tmp_path) -> None:
+    b = HardwareBackend(address=f"unix:{tmp_path}/none.sock", connect_timeout_s=0.3)
+    with pytest.raises(UnavailableError, match="no robot driver"):
+        b.connect()
