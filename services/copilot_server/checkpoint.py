@@ -77,6 +77,9 @@ class SkillConfig:
     adapt_hidden: tuple[int, ...] = (256, 128)
     encoder_hidden: tuple[int, ...] = (64, 32)
     checkpoint_id: str = ""
+    axis_agnostic: bool = False
+    """The skill ignores the commanded axis (``hold``): any known axis name, ``""`` or ``none`` is accepted and the
+    observation carries the axis it was trained with (``axes[0]``)."""
     training: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:

@@ -93,6 +93,10 @@ class Skill:
         return np.clip(prev_target + self.config.action_scale * delta, self.lower, self.upper)
 
 
+def _axis(sk: Skill, axis: str) -> str:
+    return sk.config.axes[0] if sk.config.axis_agnostic else axis
+
+
 class HandStream:
     """Per-stream state: the side, the skill/axis engaged and the last ``history`` feature steps."""
 
@@ -136,6 +140,8 @@ class CopilotEngine:
                 "skill", f"unknown skill {name!r}; served: {sorted(self.skills)}; did you mean {close}?"
             )
         sk = self.skills[name]
+        if sk.config.axis_agnostic and (axis in AXES or axis in ("", "none")):
+            return sk
         if axis not in sk.config.axes:
             raise ValidationError("axis", f"skill {name!r} serves axes {list(sk.config.axes)}, got {axis!r}")
         return sk
@@ -159,8 +165,8 @@ class CopilotEngine:
         elif stream.side != obs.side:
             raise ValidationError("side", f"this stream controls the {stream.side} hand, got {obs.side!r}")
         spec = sk.config.obs
-        history = stream.push(step_features(sk.config, obs), (obs.skill, obs.axis), spec.history)
-        return sk, assemble(spec, history, force_features(spec, obs.tactile), obs.axis)
+        history = stream.push(step_features(sk.config, obs), (obs.skill, _axis(sk, obs.axis)), spec.history)
+        return sk, assemble(spec, history, force_features(spec, obs.tactile), _axis(sk, obs.axis))
 
     def step(self, stream: HandStream, obs: HandObservation) -> HandCommand:
         """One policy step on a stream: update its history, run the student, integrate the targets."""
@@ -175,7 +181,7 @@ class CopilotEngine:
         spec = sk.config.obs
         feats = step_features(sk.config, obs)
         return self._command(
-            sk, obs, assemble(spec, [feats] * spec.history, force_features(spec, obs.tactile), obs.axis), t0
+            sk, obs, assemble(spec, [feats] * spec.history, force_features(spec, obs.tactile), _axis(sk, obs.axis)), t0
         )
 
     def _command(self, sk: Skill, obs: HandObservation, obs_vec: np.ndarray, t0: float) -> HandCommand:

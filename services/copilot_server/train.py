@@ -83,6 +83,7 @@ class Exporter:
             adapt_hidden=s.adapt_hidden,
             encoder_hidden=t.encoder_hidden,
             checkpoint_id=checkpoint_id,
+            axis_agnostic=self.opts.skill == "hold",
             training=self.record,
         )
 

@@ -119,3 +119,17 @@ def test_stream_keeps_its_side(ckpt_root: Path) -> None:
     engine.step(stream, hand_obs(1, side="left"))
     with pytest.raises(ValidationError, match="left hand"):
         engine.step(stream, hand_obs(2, side="right"))
+
+
+def test_hold_ignores_the_axis(tmp_path: Path) -> None:
+    import dataclasses
+    import json
+
+    cfg = write_checkpoint(tmp_path, "hold", ("z+",))
+    (tmp_path / "hold" / "config.json").write_text(json.dumps(dataclasses.replace(cfg, axis_agnostic=True).to_json()))
+    engine = CopilotEngine.from_checkpoints(tmp_path)
+    ref = engine.act(hand_obs(1, skill="hold", axis="z+"))
+    for axis in ("z-", "x+", "", "none"):
+        np.testing.assert_array_equal(engine.act(hand_obs(1, skill="hold", axis=axis)).target, ref.target)
+    with pytest.raises(ValidationError):
+        engine.act(hand_obs(1, skill="hold", axis="sideways"))
