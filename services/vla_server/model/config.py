@@ -53,7 +53,7 @@ class MoDEConfig:
 
     num_experts: int = 8
     top_k: int = 1
-    expert_mlp_dim: int = 2048
+    expert_mlp_dim: int = 1024
     num_heads: int = 8
     head_dim: int = 256
     capacity_factor: float = 1.25
@@ -157,7 +157,7 @@ def paper() -> ModelConfig:
         vision=VisionConfig(width=1152, depth=27, mlp_dim=4304, num_heads=16, patch_size=14, image_size=224),
         vlm=GemmaConfig(width=2048, depth=18, mlp_dim=16_384, num_heads=8, num_kv_heads=1, head_dim=256),
         expert=GemmaConfig(width=1024, depth=18, mlp_dim=4096, num_heads=8, num_kv_heads=1, head_dim=256),
-        mode=MoDEConfig(num_experts=8, expert_mlp_dim=2048, num_heads=8, head_dim=256),
+        mode=MoDEConfig(num_experts=8, expert_mlp_dim=1024, num_heads=8, head_dim=256),
     )
 
 
@@ -180,10 +180,10 @@ def tiny() -> ModelConfig:
     """CPU tests: forward + 10-step sample well under a second."""
     return ModelConfig(
         name="tiny",
-        vision=VisionConfig(width=32, depth=1, mlp_dim=64, num_heads=2, patch_size=8, image_size=32),
-        vlm=GemmaConfig(width=48, depth=2, mlp_dim=96, num_heads=2, num_kv_heads=1, head_dim=16),
+        vision=VisionConfig(width=32, depth=2, mlp_dim=64, num_heads=2, patch_size=8, image_size=96),
+        vlm=GemmaConfig(width=64, depth=2, mlp_dim=256, num_heads=2, num_kv_heads=1, head_dim=16),
         expert=GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16),
-        mode=MoDEConfig(num_experts=8, expert_mlp_dim=48, num_heads=2, head_dim=16),
+        mode=MoDEConfig(num_experts=8, expert_mlp_dim=32, num_heads=2, head_dim=16),
         vocab_size=259,
         max_token_len=16,
     )

@@ -36,12 +36,22 @@ class RMSNorm(nn.Module):
         return (y * (1.0 + self.weight.float())).to(x.dtype)
 
 
-def apply_rope(x: Float[Tensor, "b h s d"], positions: Int[Tensor, "b s"], theta: float) -> Float[Tensor, "b h s d"]:
+def rope_tables(positions: Int[Tensor, "b s"], head_dim: int, theta: float) -> tuple[Tensor, Tensor]:
+    """``cos, sin`` of the RoPE angles, ``[b, 1, s, head_dim / 2]`` float32; shared by every layer."""
+    half = head_dim // 2
+    inv_freq = theta ** (-2.0 * torch.arange(half, device=positions.device, dtype=torch.float32) / head_dim)
+    angles = positions[:, None, :, None].float() * inv_freq
+    return angles.cos(), angles.sin()
+
+
+def apply_rope(
+    x: Float[Tensor, "b h s d"],
+    positions: Int[Tensor, "b s"],
+    theta: float,
+    tables: tuple[Tensor, Tensor] | None = None,
+) -> Float[Tensor, "b h s d"]:
     """Rotary embedding; the first and second halves of ``d`` are the two rotated coordinates."""
-    half = x.shape[-1] // 2
-    inv_freq = theta ** (-2.0 * torch.arange(half, device=x.device, dtype=torch.float32) / x.shape[-1])
-    angles = positions[:, None, :, None].float() * inv_freq  # b 1 s half
-    cos, sin = angles.cos(), angles.sin()
+    cos, sin = tables if tables is not None else rope_tables(positions, x.shape[-1], theta)
     x1, x2 = x.float().chunk(2, dim=-1)
     return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], dim=-1).to(x.dtype)
 
@@ -140,14 +150,15 @@ class MixtureTransformer(nn.Module):
         lengths = [x.shape[1] for _, x in streams]
         xs = [x for _, x in streams]
         new_cache: KVCache = []
+        tables = rope_tables(positions, self.vlm.cfg.head_dim, self.rope_theta)
         for i in range(self.vlm.cfg.depth):
             blocks = [stack.layers[i] for stack, _ in streams]
             parts = [blk.qkv(x) for blk, x in zip(blocks, xs, strict=True)]
             q = torch.cat([p[0] for p in parts], dim=2)
             k = torch.cat([p[1] for p in parts], dim=2)
             v = torch.cat([p[2] for p in parts], dim=2)
-            q = apply_rope(q, positions, self.rope_theta)
-            k = apply_rope(k, positions, self.rope_theta)
+            q = apply_rope(q, positions, self.rope_theta, tables)
+            k = apply_rope(k, positions, self.rope_theta, tables)
             if return_cache:
                 new_cache.append((k, v))
             if cache is not None:

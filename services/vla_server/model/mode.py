@@ -49,6 +49,11 @@ def sinusoidal_table(n: int, dim: int, base: float = 10_000.0) -> Float[Tensor, 
     return F.pad(table, (0, dim - table.shape[1])).float()
 
 
+def one_hot(index: Tensor, n: int) -> Tensor:
+    """``F.one_hot`` without its host-side range check (keeps routing CUDA-graph capturable)."""
+    return (index[..., None] == torch.arange(n, device=index.device)).long()
+
+
 @dataclass
 class RouterStats:
     """What the router did on one call.
@@ -70,7 +75,7 @@ class RouterStats:
     def load_balance_loss(self) -> Tensor:
         """Switch loss ``E · Σ_e f_e P_e`` (f: fraction routed, P: mean prob), 1.0 when perfectly balanced."""
         num_experts = self.probs.shape[-1]
-        frac = F.one_hot(self.expert, num_experts).float().mean(dim=(0, 1))
+        frac = one_hot(self.expert, num_experts).float().mean(dim=(0, 1))
         prob = self.probs.mean(dim=(0, 1))
         return num_experts * (frac * prob).sum()
 
@@ -110,10 +115,22 @@ class SparseMoE(nn.Module):
         logits = self.router(r_in).float()
         probs = logits.softmax(dim=-1)
         gate, expert = probs.max(dim=-1)  # top-1
-        onehot = F.one_hot(expert, e)  # b n e
+        onehot = one_hot(expert, e)  # b n e
         # position of each token in its expert's queue, in token order, per sample
         slot_in_expert = ((onehot.cumsum(dim=1) - 1) * onehot).sum(-1)
         kept = slot_in_expert < cap
+        experts = self._dispatch if x.is_cuda else self._loop
+        y = experts(x, expert, slot_in_expert, kept, cap) * (gate * kept).to(x.dtype)[..., None]
+        stats = RouterStats(logits=logits, probs=probs, expert=expert, kept=kept, counts=onehot.sum(dim=1))
+        return y, stats
+
+    def _expert_mlp(self, h: Tensor, e: int | slice) -> Tensor:
+        return F.gelu(h @ self.w_in[e] + self.b_in[e], approximate="tanh") @ self.w_out[e] + self.b_out[e]
+
+    def _dispatch(self, x: Tensor, expert: Tensor, slot_in_expert: Tensor, kept: Tensor, cap: int) -> Tensor:
+        """Static shapes (GPU, CUDA graphs): scatter tokens into ``[b, E, C, d]``, batched experts, gather."""
+        b, n, d = x.shape
+        e = self.cfg.num_experts
         slot = torch.where(kept, expert * cap + slot_in_expert, torch.full_like(expert, e * cap))  # e*cap = bin
         index = slot[..., None].expand(b, n, d)
         buf = x.new_zeros(b, e * cap + 1, d).scatter(1, index, x)
@@ -121,9 +138,17 @@ class SparseMoE(nn.Module):
         h = F.gelu(torch.einsum("becd,edm->becm", h, self.w_in) + self.b_in[:, None], approximate="tanh")
         out = torch.einsum("becm,emd->becd", h, self.w_out) + self.b_out[:, None]
         out = torch.cat([out.reshape(b, e * cap, d), out.new_zeros(b, 1, d)], dim=1)
-        y = out.gather(1, index) * (gate * kept).to(out.dtype)[..., None]
-        stats = RouterStats(logits=logits, probs=probs, expert=expert, kept=kept, counts=onehot.sum(dim=1))
-        return y, stats
+        return out.gather(1, index)
+
+    def _loop(self, x: Tensor, expert: Tensor, slot_in_expert: Tensor, kept: Tensor, cap: int) -> Tensor:
+        """Exact top-1 compute (CPU, where a host sync is free): each expert runs on its kept tokens only."""
+        flat, sel = x.reshape(-1, x.shape[-1]), (expert + kept.logical_not() * self.cfg.num_experts).reshape(-1)
+        y = torch.zeros_like(flat)
+        for e in range(self.cfg.num_experts):
+            idx = (sel == e).nonzero().squeeze(1)
+            if idx.numel():
+                y = y.index_copy(0, idx, self._expert_mlp(flat[idx], e))
+        return y.view_as(x)
 
 
 @dataclass

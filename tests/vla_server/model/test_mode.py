@@ -127,3 +127,18 @@ def test_sensor_tokens_are_replicated_with_step_encoding(tiny_model, make_inputs
     torch.testing.assert_close(ctx.tokens[:, :h], z_f[:, None] + tiny_model.mode.step_pe)
     z_g = tiny_model.mode.tactile_proj(inputs.tactile)
     torch.testing.assert_close(ctx.tokens[:, h:], z_g[:, None] + tiny_model.mode.step_pe)
+
+
+def test_dispatch_and_loop_paths_agree():
+    """The static-shape scatter path (GPU) and the per-expert loop (CPU) compute the same thing."""
+    for train in (False, True):
+        moe = _moe(e=4, cf=1.0).train(train)
+        x = torch.randn(3, 12, 6)
+        _, st = moe(x)
+        onehot = F.one_hot(st.expert, 4)
+        slot = ((onehot.cumsum(1) - 1) * onehot).sum(-1)
+        cap = moe.capacity(12)
+        a = moe._dispatch(x, st.expert, slot, st.kept, cap)
+        b = moe._loop(x, st.expert, slot, st.kept, cap)
+        torch.testing.assert_close(a, b)
+        assert (a[~st.kept] == 0).all()
