@@ -146,7 +146,8 @@ def test_unclosed_writer_spills_at_exit_and_replay_spill_restores(server: Embedd
         import numpy as np
         from services.common.episode_log import EpisodeWriter, WriterConfig
         from services.common.episode_log.synthetic import random_frame
-        w = EpisodeWriter({_dead_url()!r}, "outage-exit", config=WriterConfig(spill_dir={str(tmp_path)!r}, exit_flush_s=0.2))
+        cfg = WriterConfig(spill_dir={str(tmp_path)!r}, exit_flush_s=0.2)
+        w = EpisodeWriter({_dead_url()!r}, "outage-exit", config=cfg)
         rng = np.random.default_rng(0)
         for i in range(400):
             w.append_frame(random_frame(i, rng))
@@ -157,3 +158,22 @@ def test_unclosed_writer_spills_at_exit_and_replay_spill_restores(server: Embedd
     _assert_exactly_once(server.url, "outage-exit", _frames(400))
     assert EpisodeReader(server.url).metadata("outage-exit").status == "recording"  # never closed
     assert not (tmp_path / "outage-exit").exists()
+
+
+def test_unclosed_writer_flushes_at_exit_before_the_embedded_redis_stops(tmp_path: Path) -> None:
+    script = textwrap.dedent(f"""
+        import numpy as np
+        from services.common.episode_log import EpisodeWriter, WriterConfig
+        from services.common.episode_log.synthetic import random_frame
+        from services.common.redis_conn import EmbeddedRedis
+        srv = EmbeddedRedis(data_dir={str(tmp_path / "redis")!r}).start()
+        w = EpisodeWriter(srv.url, "exit-flush", config=WriterConfig(spill_dir={str(tmp_path / "spill")!r}))
+        rng = np.random.default_rng(0)
+        for i in range(400):
+            w.append_frame(random_frame(i, rng))
+        # no close(), no stop(): the writer's exit hook must run before the server's
+    """)
+    subprocess.run([sys.executable, "-c", script], cwd=REPO, check=True, timeout=60, capture_output=True)
+    assert not list((tmp_path / "spill").rglob("*.spill"))
+    with EmbeddedRedis(data_dir=tmp_path / "redis") as srv:  # the AOF of the first server
+        _assert_exactly_once(srv.url, "exit-flush", _frames(400))

@@ -11,10 +11,11 @@ lossless round trip of your own values.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any
+from typing import Any, Final
 
 import msgpack
 import numpy as np
@@ -29,22 +30,46 @@ _NO_CHUNK = np.full(emb.ACTION_DIM, np.nan, dtype=_F32)
 _NO_CHUNK.flags.writeable = False
 
 
-def _f32(name: str, value: Any, dim: int, *, allow_nan: bool = False) -> np.ndarray:
-    """``value`` as a read-only ``[dim]`` float32 array that owns its memory, or ValidationError."""
-    arr = np.asarray(value)
+def _f32(name: str, value: Any, dim: int) -> np.ndarray:
+    """``value`` as an ``[dim]`` floating-point array (not yet cast), or ValidationError."""
+    arr = value if type(value) is np.ndarray else np.asarray(value)
     if arr.shape != (dim,):
         raise ValidationError(name, f"expected shape [{dim}], got {list(arr.shape)}")
     if arr.dtype.kind != "f":
         raise ValidationError(name, f"expected a floating-point array (float32), got dtype {arr.dtype}")
-    with np.errstate(over="ignore"):  # an overflow to Inf is reported below, by name
-        out = np.array(arr, dtype=_F32, copy=True)
-    if allow_nan:
-        if np.isinf(out).any():
-            raise ValidationError(name, "contains Inf (NaN is allowed here, Inf is not)")
-    elif not np.isfinite(out).all():
-        raise ValidationError(name, "contains NaN or Inf")
-    out.flags.writeable = False
-    return out
+    return arr
+
+
+_LAYOUT: Final = (
+    ("state", emb.STATE_DIM),
+    ("action", emb.ACTION_DIM),
+    ("force", emb.FORCE_DIM),
+    ("tactile", emb.TACTILE_DIM),
+    ("vla_action", emb.ACTION_DIM),  # last: the one part allowed to hold NaN
+)
+_OFFSETS: Final = np.cumsum([0] + [d for _, d in _LAYOUT]).tolist()
+_FINITE_END: Final = _OFFSETS[-2]
+_BYTE_OFFSETS: Final = tuple(4 * o for o in _OFFSETS)
+
+
+def _frame_buffer(values: list[np.ndarray], no_chunk: bool) -> tuple[bytes, np.ndarray]:
+    """The frame's arrays as one float32 byte string and a read-only view of it, checked against the NaN policy.
+
+    The common case costs one ``isfinite``; the per-field checks only run to name an offender.
+    """
+    if all(a.dtype == _F32 for a in values):
+        raw = b"".join([a.tobytes() for a in values])
+    else:
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflow to Inf is reported below, by name
+            raw = b"".join([a.astype(_F32).tobytes() for a in values])
+    buf = np.frombuffer(raw, dtype=_F32)  # read-only: it views immutable bytes
+    if not np.isfinite(buf[:_FINITE_END] if no_chunk else buf).all():
+        for (name, _), lo, hi in zip(_LAYOUT[:-1], _OFFSETS, _OFFSETS[1:], strict=False):
+            if not np.isfinite(buf[lo:hi]).all():
+                raise ValidationError(name, "contains NaN or Inf")
+        if np.isinf(buf[_FINITE_END:]).any():
+            raise ValidationError("vla_action", "contains Inf (NaN is allowed here, Inf is not)")
+    return raw, buf
 
 
 def _step(value: Any, name: str = "step") -> int:
@@ -60,7 +85,7 @@ def _finite(name: str, value: Any) -> float:
         out = float(value)
     except (TypeError, ValueError):
         raise ValidationError(name, f"expected a real number, got {type(value).__name__}") from None
-    if not np.isfinite(out):
+    if not math.isfinite(out):
         raise ValidationError(name, f"must be finite, got {out}")
     return out
 
@@ -71,7 +96,7 @@ def _arr(data: bytes, dim: int, name: str) -> np.ndarray:
     return np.frombuffer(data, dtype=_F32)  # read-only view of immutable bytes
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Frame:
     """One control tick as logged (DESIGN §5).
 
@@ -87,6 +112,8 @@ class Frame:
         trigger: IMCopilot trigger ``c`` in [0, 1] as the arbiter used it.
         sim_time: seconds of simulated time (0 on hardware).
         wall_time: unix seconds when the tick was composed.
+
+    Frames compare by identity; use :meth:`equals` for bit-for-bit equality.
     """
 
     step: int
@@ -103,16 +130,15 @@ class Frame:
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         set_(self, "step", _step(self.step))
-        set_(self, "state", _f32("state", self.state, emb.STATE_DIM))
-        set_(self, "action", _f32("action", self.action, emb.ACTION_DIM))
-        set_(self, "force", _f32("force", self.force, emb.FORCE_DIM))
-        set_(self, "tactile", _f32("tactile", self.tactile, emb.TACTILE_DIM))
-        if self.vla_action is None:  # type: ignore[comparison-overlap]  # None means "no chunk" too
-            set_(self, "vla_action", _NO_CHUNK)
-        elif self.vla_action is not _NO_CHUNK:
-            set_(self, "vla_action", _f32("vla_action", self.vla_action, emb.ACTION_DIM, allow_nan=True))
+        vla = _NO_CHUNK if self.vla_action is None else self.vla_action  # type: ignore[comparison-overlap]
+        given = [self.state, self.action, self.force, self.tactile, vla]
+        arrays = [_f32(name, v, dim) for (name, dim), v in zip(_LAYOUT, given, strict=True)]
+        raw, buf = _frame_buffer(arrays, no_chunk=vla is _NO_CHUNK)
+        for (name, _), lo, hi in zip(_LAYOUT, _OFFSETS, _OFFSETS[1:], strict=False):
+            set_(self, name, buf[lo:hi])  # read-only views of one byte string this frame owns
+        set_(self, "_raw", raw)
         src = tuple(self.hand_source)
-        if len(src) != 2 or any(s not in emb.HAND_SOURCES for s in src):
+        if len(src) != 2 or src[0] not in emb.HAND_SOURCES or src[1] not in emb.HAND_SOURCES:
             raise ValidationError("hand_source", f"expected (left, right) from {list(emb.HAND_SOURCES)}, got {src}")
         set_(self, "hand_source", src)
         trig = _finite("trigger", self.trigger)
@@ -124,18 +150,20 @@ class Frame:
 
     def to_msgpack(self) -> bytes:
         """The stored form: a msgpack map, arrays as raw float32 bytes."""
+        raw: bytes = self.__dict__.get("_raw") or b"".join(getattr(self, n).tobytes() for n, _ in _LAYOUT)
+        b = _BYTE_OFFSETS
         return msgpack.packb(
             {
                 "step": self.step,
                 "sim_time": self.sim_time,
                 "wall_time": self.wall_time,
-                "state": self.state.tobytes(),
-                "action": self.action.tobytes(),
-                "vla_action": self.vla_action.tobytes(),
+                "state": raw[b[0] : b[1]],
+                "action": raw[b[1] : b[2]],
+                "vla_action": raw[b[4] : b[5]],
                 "hand_source": self.hand_source,
                 "trigger": self.trigger,
-                "force": self.force.tobytes(),
-                "tactile": self.tactile.tobytes(),
+                "force": raw[b[2] : b[3]],
+                "tactile": raw[b[3] : b[4]],
             }
         )
 

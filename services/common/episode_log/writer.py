@@ -98,7 +98,7 @@ class EpisodeWriter:
             self._submit(("h", self._keys[0], _strings(meta)))
             self._submit(("znx", schema.INDEX_KEY, self._started_at, episode_id))
         self._drainer.start()
-        _LIVE.add(self)
+        _track(self)
 
     # --- caller side: validate, then queue (or spill); never the network ---------------------
 
@@ -272,7 +272,22 @@ def replay_spill(url: str, spill_dir: str | Path | None = None, episode_id: str 
         client.close()
 
 
-@atexit.register
+_hook_registered = False
+
+
+def _track(writer: EpisodeWriter) -> None:
+    """Remember an open writer; the exit hook is registered with the first one.
+
+    atexit runs hooks last-registered-first, so registering here (after any embedded Redis the
+    writer talks to was started, and its stop hook registered) lets writers flush before it stops.
+    """
+    global _hook_registered
+    if not _hook_registered:
+        atexit.register(_close_at_exit)
+        _hook_registered = True
+    _LIVE.add(writer)
+
+
 def _close_at_exit() -> None:
     """At interpreter exit: give each open writer a moment to flush, then spill the rest to disk."""
     for w in list(_LIVE):
