@@ -165,7 +165,7 @@ class ControlLoop:
     # --- one tick -------------------------------------------------------------------------------
 
     def _tick(self) -> None:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         backend, step = self.d.backend, self.step
         while self._posted:
             kind, fields = self._posted.popleft()
@@ -188,7 +188,7 @@ class ControlLoop:
                 images = self._log_images(state, step, images)
         self._last_sent, self._last_state = sent, state
         self._log_tick(state, sent, vla, composed, trigger, flag)
-        self.stats.tick(composed.hand_sources, bool(self._links), time.perf_counter() - t0)
+        self.stats.tick(composed.hand_sources, bool(self._links), time.perf_counter() - t0, time.thread_time() - c0)
         self.step += 1
 
     def _maybe_request(self, state: RobotState, step: int) -> dict[str, np.ndarray]:

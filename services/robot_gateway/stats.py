@@ -22,14 +22,18 @@ class LoopStats:
         self.overruns = 0
         self.copilot_ticks = 0
         self.tick_s: deque[float] = deque(maxlen=window)
+        """Wall time of each tick's work (excludes the pacing sleep)."""
+        self.tick_cpu_s: deque[float] = deque(maxlen=window)
+        """CPU time of the loop thread per tick (excludes preemption by other threads/processes)."""
         self.sources: dict[str, Counter[str]] = {"left": Counter(), "right": Counter()}
         self.events: Counter[str] = Counter()
         self.started = time.monotonic()
         self._last_overrun_log = -1e9
 
-    def tick(self, hand_sources: tuple[str, str], copilot: bool, seconds: float) -> None:
+    def tick(self, hand_sources: tuple[str, str], copilot: bool, seconds: float, cpu_s: float = 0.0) -> None:
         self.ticks += 1
         self.tick_s.append(seconds)
+        self.tick_cpu_s.append(cpu_s)
         self.sources["left"][hand_sources[0]] += 1
         self.sources["right"][hand_sources[1]] += 1
         self.copilot_ticks += int(copilot)
