@@ -40,6 +40,7 @@ def serve(
     log_level: Annotated[str, _opt("Log level.", "LOG_LEVEL")] = "info",
 ) -> None:
     """Serve one robot: REST /v1 episodes on --port, Teleop gRPC on --grpc-port; SIGTERM stops cleanly."""
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering unless told otherwise
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s robot_gateway %(levelname)s %(name)s: %(message)s")
     from services.common.errors import DexmodeError
     from services.robot_gateway.config import GatewayConfig

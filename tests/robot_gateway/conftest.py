@@ -13,6 +13,7 @@ import pytest
 from services.common import embodiment as emb
 from services.common.types import ActionChunk, HandCommand, HandObservation, Observation
 
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, as `make test` sets it
 REDIS_URL = os.environ.get("REDIS_URL", "redis://127.0.0.1:6379/0")
 
 
