@@ -10,7 +10,7 @@ import pytest
 from services.common.episode_log import EpisodeReader, EpisodeWriter, Event, ImageRecord, WriterConfig, schema
 from services.common.episode_log.ops import apply_ops
 from services.common.episode_log.synthetic import random_frame, record_synthetic_episode
-from services.common.errors import NotFoundError, ValidationError
+from services.common.errors import ConflictError, NotFoundError, ValidationError
 from services.common.redis_conn import connect
 
 
@@ -62,7 +62,7 @@ def test_bad_records_raise_at_once_and_nothing_is_written(redis_url: str, episod
     with pytest.raises(ValidationError, match="mode"):
         EpisodeWriter(redis_url, episode_id + "x", mode="dance", config=cfg)
     w.close()
-    with pytest.raises(ValidationError, match="closed"):
+    with pytest.raises(ConflictError, match="closed"):
         w.append_frame(random_frame(9, rng))
     reader = EpisodeReader(redis_url)
     assert [f.step for f in reader.frames(episode_id)] == [5]

@@ -40,7 +40,7 @@ from services.common.episode_log.drain import Drainer
 from services.common.episode_log.ops import Op, pack_op
 from services.common.episode_log.records import Event, Frame, ImageRecord
 from services.common.episode_log.spill import SpillLog
-from services.common.errors import UnavailableError, ValidationError
+from services.common.errors import ConflictError, UnavailableError, ValidationError
 from services.common.redis_conn import connect
 
 log = logging.getLogger(__name__)
@@ -107,6 +107,7 @@ class EpisodeWriter:
 
         Raises:
             ValidationError: not a Frame, or its step is not above the last one.
+            ConflictError: the writer is closed.
         """
         if not isinstance(frame, Frame):
             raise ValidationError("frame", f"expected a Frame, got {type(frame).__name__}")
@@ -125,6 +126,7 @@ class EpisodeWriter:
 
         Raises:
             ValidationError: not an Event, or its step is below the last event's.
+            ConflictError: the writer is closed.
         """
         if not isinstance(event, Event):
             raise ValidationError("event", f"expected an Event, got {type(event).__name__}")
@@ -143,6 +145,7 @@ class EpisodeWriter:
 
         Raises:
             ValidationError: not an ImageRecord, or out of order.
+            ConflictError: the writer is closed.
         """
         if not isinstance(image, ImageRecord):
             raise ValidationError("image", f"expected an ImageRecord, got {type(image).__name__}")
@@ -165,7 +168,7 @@ class EpisodeWriter:
     def _submit(self, op: Op) -> None:
         """Queue ``op``, or spill it when the queue is full or Redis is away. Caller holds ``_lock``."""
         if self._closed:
-            raise ValidationError("writer", f"episode {self.episode_id} is closed")
+            raise ConflictError(f"episode {self.episode_id}: the writer is closed")
         seq = self._seq
         if not self._spilling and len(self._queue) < self.config.queue_size:
             self._queue.append((seq, op))
