@@ -62,7 +62,7 @@ def latency(args: argparse.Namespace) -> dict[str, Any]:
 
     async def timed_in_process(seed: int) -> float:
         t0 = time.perf_counter()
-        await engine.infer(obs, seed=seed)
+        await engine.infer(obs, seed=seed, num_steps=args.num_steps)
         return 1e3 * (time.perf_counter() - t0)
 
     out: dict[str, Any] = {}
@@ -70,13 +70,13 @@ def latency(args: argparse.Namespace) -> dict[str, Any]:
         for encoding in ("raw", "jpeg"):
             with VlaClient(f"127.0.0.1:{srv.port}", timeout=30, token="", image_encoding=encoding) as client:
                 for k in range(5):  # warm the channel and the JIT-free paths
-                    client.infer(obs, seed=k)
+                    client.infer(obs, seed=k, num_steps=args.num_steps)
                     srv.call(timed_in_process(k))
                 local, remote, server_ms = [], [], []
                 for k in range(args.iters):
                     local.append(srv.call(timed_in_process(k)))
                     t0 = time.perf_counter()
-                    chunk = client.infer(obs, seed=k)
+                    chunk = client.infer(obs, seed=k, num_steps=args.num_steps)
                     remote.append(1e3 * (time.perf_counter() - t0))
                     server_ms.append(chunk.server_ms)
             out[encoding] = {
@@ -93,7 +93,7 @@ def latency(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
-async def _closed_loop(target: str, n: int, seconds: float) -> tuple[int, list[float]]:
+async def _closed_loop(target: str, n: int, seconds: float) -> tuple[float, list[float]]:
     """``n`` clients each sending the next request as soon as the last one answers."""
     obs = [synthetic_observation(i) for i in range(n)]
     async with AsyncVlaClient(target, timeout=60, token="") as client:
@@ -113,29 +113,37 @@ async def _closed_loop(target: str, n: int, seconds: float) -> tuple[int, list[f
         t0 = time.perf_counter()
         counts = await asyncio.gather(*[worker(i) for i in range(n)])
         elapsed = time.perf_counter() - t0
-    return int(sum(counts) / elapsed * 1000), lat  # requests per 1000 s, as an int for the table
+    return sum(counts) / elapsed, lat
 
 
 def throughput(args: argparse.Namespace) -> dict[str, Any]:
+    """Rounds interleave the client counts, so a change in background load hits every count alike."""
     out: dict[str, Any] = {}
     for label, max_batch, delay in (("batching_on", 16, 2.0), ("batching_off", 1, 0.0)):
         srv = _server(args, max_batch=max_batch, delay_ms=delay)
         try:
-            rows = {}
             engine = srv.server.engine
             assert engine is not None
-            for n in CLIENTS:
-                calls0 = engine.model_calls
-                rate_milli, lat = asyncio.run(_closed_loop(f"127.0.0.1:{srv.port}", n, args.seconds))
-                calls = engine.model_calls - calls0
-                rows[n] = {
-                    "req_per_s": rate_milli / 1000,
-                    "p50_ms": _pct(lat, 50),
-                    "p99_ms": _pct(lat, 99),
-                    "mean_batch": (len(lat) + 1) / max(1, calls),
+            done = dict.fromkeys(CLIENTS, 0.0)
+            lats: dict[int, list[float]] = {n: [] for n in CLIENTS}
+            calls = dict.fromkeys(CLIENTS, 0)
+            for _ in range(args.rounds):
+                for n in CLIENTS:
+                    calls0 = engine.model_calls
+                    rate, lat = asyncio.run(_closed_loop(f"127.0.0.1:{srv.port}", n, args.seconds / args.rounds))
+                    calls[n] += engine.model_calls - calls0
+                    done[n] += rate / args.rounds
+                    lats[n] += lat
+            rows = {
+                n: {
+                    "req_per_s": done[n],
+                    "speedup": done[n] / done[1],
+                    "mean_batch": len(lats[n]) / max(1, calls[n] - args.rounds),  # minus each round's warm-up call
+                    "p50_ms": _pct(lats[n], 50),
+                    "p99_ms": _pct(lats[n], 99),
                 }
-            for n in CLIENTS:
-                rows[n]["speedup"] = rows[n]["req_per_s"] / rows[1]["req_per_s"]
+                for n in CLIENTS
+            }
             out[label] = rows
         finally:
             srv.stop()
@@ -149,6 +157,8 @@ def main() -> None:
     parser.add_argument("--dtype", default="auto")
     parser.add_argument("--iters", type=int, default=60, help="latency samples per encoding")
     parser.add_argument("--seconds", type=float, default=4.0, help="throughput window per client count")
+    parser.add_argument("--rounds", type=int, default=4, help="interleaved rounds over the client counts")
+    parser.add_argument("--num-steps", type=int, default=10, help="Euler steps in the latency section")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--json", action="store_true", help="print one JSON object at the end")
     parser.add_argument("--skip-throughput", action="store_true")
@@ -156,7 +166,11 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     lat = latency(args)
-    print(f"\n== latency, 1 client, 3x224² images, preset {args.preset} on {args.device} ==")
+    import os
+
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"\n== latency, 1 client, 3x224² images, {args.num_steps} steps, preset {args.preset} on {args.device} ==")
+    print(f"(load average {load:.1f} on {os.cpu_count()} cores; torch threads {args.threads})")
     print(
         f"{'wire':6} {'in-proc p50':>12} {'p99':>8} {'gRPC p50':>10} {'p99':>8} {'overhead p50':>13} {'rtt-server':>11}"
     )
@@ -170,7 +184,7 @@ def main() -> None:
     if args.skip_throughput:
         return
     thr = throughput(args)
-    print(f"\n== throughput, closed-loop clients, {args.seconds:.0f} s each ==")
+    print(f"\n== throughput, closed-loop clients, {args.seconds:.0f} s each in {args.rounds} interleaved rounds ==")
     print(f"{'batching':13} {'clients':>7} {'req/s':>8} {'speedup':>8} {'mean batch':>11} {'p50 ms':>8} {'p99 ms':>8}")
     for label, rows in thr.items():
         for n, r in rows.items():
