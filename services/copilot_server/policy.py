@@ -45,7 +45,7 @@ class LatentMLPModel(MLPModel):
             obs, obs_groups, obs_set, output_dim, hidden_dims, activation, obs_normalization, distribution_cfg
         )
         if privileged_group not in self.obs_groups:
-            raise ValueError(f"privileged group {privileged_group!r} not in {self.obs_set_groups(obs_groups, obs_set)}")
+            raise ValueError(f"privileged group {privileged_group!r} not among {obs_set!r} groups {self.obs_groups}")
         self.privileged_group = privileged_group
         self.plain_groups = [g for g in self.obs_groups if g != privileged_group]
         self.plain_dim = sum(int(obs[g].shape[-1]) for g in self.plain_groups)
@@ -60,10 +60,6 @@ class LatentMLPModel(MLPModel):
         self.mlp = MLP(self.plain_dim + latent_dim, out, hidden_dims, activation)
         if self.distribution is not None:
             self.distribution.init_mlp_weights(self.mlp)
-
-    @staticmethod
-    def obs_set_groups(obs_groups: dict[str, list[str]], obs_set: str) -> list[str]:
-        return list(obs_groups.get(obs_set, []))
 
     def plain_obs(self, obs: TensorDict) -> Float[Tensor, "b o"]:
         return torch.cat([obs[g] for g in self.plain_groups], dim=-1)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -157,7 +157,3 @@ def run(opts: TrainOptions) -> None:
         student.learn(opts.student_steps, slog, on_checkpoint=on_student)
         slog.close()
     save_wall()
-
-
-def with_overrides(opts: TrainOptions, **kw: Any) -> TrainOptions:
-    return replace(opts, **kw)
