@@ -137,6 +137,7 @@ class ControlLoop:
     def _begin(self) -> None:
         with self.d.backend_lock:
             state = self.d.backend.reset(self.spec.seed)
+            self._warm_up()
         self._last_state = state
         self._last_sent = self.safety.hold(state.qpos)
         self.emit("start", spec=self.spec.to_dict(), backend=self.d.backend.info(), dt=self.dt)
@@ -144,7 +145,15 @@ class ControlLoop:
             self.scheduler.start()
         elif self.spec.needs_vla:
             self.emit("vla_lost", error="no VLA client configured")
+        self.stats.restart_clock()
         self.pacer.start()
+
+    def _warm_up(self) -> None:
+        """Render once before the first tick: a renderer's first frame (GL context, buffers) is slow."""
+        if self.scheduler is not None:
+            self.d.backend.render(emb.VLA_CAMERAS, emb.IMAGE_HEIGHT, emb.IMAGE_WIDTH)
+        if self._image_every:
+            self.d.backend.render(self.cfg.log_cameras, self.cfg.log_image_size, self.cfg.log_image_size)
 
     def _end(self) -> None:
         while self._posted:

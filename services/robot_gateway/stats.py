@@ -38,6 +38,10 @@ class LoopStats:
         self.sources["right"][hand_sources[1]] += 1
         self.copilot_ticks += int(copilot)
 
+    def restart_clock(self) -> None:
+        """Rates count from the first tick, not from construction."""
+        self.started = time.monotonic()
+
     def count_event(self, kind: str) -> None:
         self.events[kind] += 1
 
