@@ -1,0 +1,1 @@
+"""Training data and loops for MoDE-VLA (the demo checkpoint: scripted tabletop episodes)."""
