@@ -14,7 +14,7 @@ import grpc
 import numpy as np
 
 from services.common import embodiment as emb
-from services.common.codec import decode_tensor, encode_tensor
+from services.common.codec import decode_tensor, encode_image, encode_tensor
 from services.common.errors import DecodeError
 from services.common.proto_gen.dexmode.v1 import robot_pb2, robot_pb2_grpc
 from services.robot_gateway.core import GatewayCore
@@ -40,8 +40,10 @@ def decode_teleop(msg: robot_pb2.TeleopCommand) -> tuple[dict[str, np.ndarray | 
     return groups, pedals
 
 
-def encode_feedback(fb: Feedback) -> robot_pb2.RobotFeedback:
+def encode_feedback(fb: Feedback, images: dict | None = None) -> robot_pb2.RobotFeedback:
+    """One feedback message; ``images`` are already-encoded JPEG ``Image`` messages (low rate)."""
     return robot_pb2.RobotFeedback(
+        images=images or {},
         step=fb.step, timestamp=fb.timestamp, state=encode_tensor(fb.state), force=encode_tensor(fb.force),
         tactile=encode_tensor(fb.tactile), contacts=fb.contacts(), hand_sources=list(fb.hand_sources),
         acked_seq=fb.acked_seq, estop=fb.estop,
@@ -71,11 +73,16 @@ class TeleopServicer(robot_pb2_grpc.RobotGatewayServiceServicer):
                 done.set()
 
         threading.Thread(target=read, name="teleop-reader", daemon=True).start()
-        version = 0
+        version, sent_frames = 0, None
         while context.is_active() and not done.is_set():
             version, fb = self.core.feedback.wait_newer(version, self.timeout)
-            if fb is not None and not done.is_set():
-                yield encode_feedback(fb)
+            if fb is None or done.is_set():
+                continue
+            images = None
+            if fb.images and fb.images is not sent_frames:  # a new camera frame (10 Hz): JPEG it once
+                sent_frames = fb.images
+                images = {k: encode_image(v, "jpeg", quality=75) for k, v in fb.images.items()}
+            yield encode_feedback(fb, images)
         if error:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, error[0])
 

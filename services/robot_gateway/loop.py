@@ -79,6 +79,8 @@ class ControlLoop:
         self._trig_on = False
         self._had_vla = False
         self._pedals: Any = None
+        self._frames: dict[str, np.ndarray] = {}
+        """The newest logged camera frames, for the operator's feedback."""
         self._last_sent = np.zeros(emb.STATE_DIM, dtype=np.float32)
         self._last_state: RobotState | None = None
         self._stop = threading.Event()
@@ -196,6 +198,8 @@ class ControlLoop:
             if self._image_every and step % self._image_every == 0:
                 images = self._log_images(state, step, images)
         self._last_sent, self._last_state = sent, state
+        if images and self._image_every and step % self._image_every == 0:
+            self._frames = {c: images[c] for c in self.cfg.log_cameras if c in images}
         self._log_tick(state, sent, vla, composed, trigger, flag)
         self.stats.tick(composed.hand_sources, bool(self._links), time.perf_counter() - t0, time.thread_time() - c0)
         self.step += 1
@@ -303,7 +307,7 @@ class ControlLoop:
         if self.d.feedback is not None:
             self.d.feedback.publish(Feedback(
                 self.step, state.time, state.qpos, state.force, state.tactile, composed.hand_sources,
-                self.d.teleop.seq, self.d.estop.is_set(),
+                self.d.teleop.seq, self.d.estop.is_set(), self._frames,
             ))  # fmt: skip
 
     def snapshot(self) -> dict[str, Any]:

@@ -58,9 +58,13 @@ def test_teleop_stream_drives_the_robot_and_pedal_engages_copilot(served) -> Non
 
     threading.Thread(target=read, daemon=True).start()
     wait_until(lambda: out.qsize() > 30, timeout=10)
-    last = None
+    seen = []
     while not out.empty():
-        last = out.get_nowait()
+        seen.append(out.get_nowait())
+    last = seen[-1]
+    jpegs = [fb.images["head_left"] for fb in seen if "head_left" in fb.images]
+    assert jpegs and jpegs[0].encoding == jpegs[0].JPEG and jpegs[0].height == 224  # low-rate camera frames
+    assert len(jpegs) < len(seen) / 3
     state = decode_tensor(last.state, shape=(emb.STATE_DIM,))
     assert np.allclose(state[emb.ARM], arm, atol=1e-5)  # delta-limited ramp reached the operator's target
     assert list(last.hand_sources) == ["hold", "hold"]  # no hand targets sent: hands hold
