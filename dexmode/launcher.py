@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dexmode.compose import ServiceSpec, dependency_order, load_compose, localize
+from dexmode.compose import COMPOSE_FILE, ServiceSpec, dependency_order, load_compose, localize
 
 log = logging.getLogger("dexmode.up")
 
@@ -117,7 +117,9 @@ class Launcher:
         env.update({k: localize(v, dict.fromkeys(names)) for k, v in spec.environment.items()})
         log_path = self.log_dir / f"{spec.name}.log"
         with open(log_path, "ab") as fh:
-            proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+            # Relative paths in the compose file are relative to it, as in the image's WORKDIR.
+            cwd = (self._compose_file or COMPOSE_FILE).resolve().parent
+            proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=cwd, start_new_session=True)
         run = _Running(spec, proc, log_path)
         with self._lock:
             self.running.append(run)
