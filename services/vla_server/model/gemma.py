@@ -10,6 +10,7 @@ stream continues with its own output projection and MLP.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -152,7 +153,7 @@ class MixtureTransformer(nn.Module):
         new_cache: KVCache = []
         tables = rope_tables(positions, self.vlm.cfg.head_dim, self.rope_theta)
         for i in range(self.vlm.cfg.depth):
-            blocks = [stack.layers[i] for stack, _ in streams]
+            blocks = [cast(GemmaBlock, stack.layers[i]) for stack, _ in streams]
             parts = [blk.qkv(x) for blk, x in zip(blocks, xs, strict=True)]
             q = torch.cat([p[0] for p in parts], dim=2)
             k = torch.cat([p[1] for p in parts], dim=2)

@@ -167,6 +167,9 @@ class MoDEContext:
 class MoDE(nn.Module):
     """Force/tactile tokens → one attention over ``[Z_prefix ‖ Z_suffix ‖ Z̃_f ‖ Z̃_g]`` → MoE → W1/W2."""
 
+    step_pe: Tensor
+    perm: Tensor
+
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from services.common import embodiment as emb
-from services.vla_server.model import ModeVLA, build_model
+from services.vla_server.model import ModeVLA, build_model, get_preset
 
 
 def test_runtime_shape_checks_are_on(tiny_model, make_inputs):
@@ -199,10 +199,13 @@ def test_tiny_is_fast(tiny_model, make_inputs, make_noise):
 def test_tiny_overfits_fixed_batch(make_inputs):
     """The classic sanity check: a fixed batch of 8 (observations, actions, noise and t all fixed) is learned.
 
-    H is shortened to 10 so the 2-layer tiny model memorises it in ~300 steps; MoE aux losses stay on.
+    H is shortened to 10 and the images to one 32² view so the 2-layer tiny model memorises the batch in
+    ~300 steps within seconds; MoE aux losses stay on.
     """
     torch.manual_seed(0)
-    model = build_model("tiny", action_horizon=10).train()
+    base = get_preset("tiny")
+    vision = dataclasses.replace(base.vision, image_size=32)
+    model = build_model(base, action_horizon=10, num_views=1, vision=vision).train()
     cfg = model.config
     inputs = make_inputs(cfg, b=8, seed=11)
     g = torch.Generator().manual_seed(12)
