@@ -18,6 +18,10 @@ Guarantees:
     nothing is dropped when it raises. ``close(t)`` writes the end metadata, flushes and stops the
     thread; if Redis is still down it leaves the rest fsynced in the spill directory, where the next
     writer of that episode or :func:`replay_spill` picks it up, and raises ``UnavailableError``.
+
+One writer per episode at a time. An entry id names a record: a writer that resumes an episode
+(same id, same spill directory) re-sends the same records for the same steps, as a retry does;
+a different event at an already-written (step, seq) would be taken for a retry and not stored.
 """
 
 from __future__ import annotations
@@ -77,6 +81,9 @@ class EpisodeWriter:
         self.episode_id = schema.check_episode_id(episode_id)
         if mode not in MODES:
             raise ValidationError("mode", f"expected one of {list(MODES)}, got {mode!r}")
+        meta = {"episode_id": episode_id, "task": task, "instruction": instruction, "mode": mode, "seed": int(seed)}
+        meta |= {"status": schema.STATUS_RECORDING, "schema": schema.SCHEMA_VERSION, **(extra or {})}
+        start_meta = _strings(meta)  # validated before anything is created
         self.config = cfg = config or WriterConfig()
         self.url = url
         self._keys = schema.episode_keys(episode_id)
@@ -91,11 +98,9 @@ class EpisodeWriter:
         self.n_frames = self.n_images = self.n_events = 0
         self._started_at = time.time()
         self._drainer = Drainer(self, connect(url, socket_timeout=cfg.socket_timeout))
-        meta = {"episode_id": episode_id, "task": task, "instruction": instruction, "mode": mode, "seed": int(seed)}
-        meta |= {"status": schema.STATUS_RECORDING, "schema": schema.SCHEMA_VERSION, **(extra or {})}
         with self._lock:
             self._submit(("hnx", self._keys[0], "started_at", repr(self._started_at)))
-            self._submit(("h", self._keys[0], _strings(meta)))
+            self._submit(("h", self._keys[0], start_meta))
             self._submit(("znx", schema.INDEX_KEY, self._started_at, episode_id))
         self._drainer.start()
         _track(self)
