@@ -49,6 +49,7 @@ HEALTH_SERVICE = "grpc.health.v1.Health"
 REFLECTION_SERVICE = reflection.SERVICE_NAME
 EXEMPT_FROM_AUTH = (f"/{HEALTH_SERVICE}/",)
 """Method prefixes that never need a token: probes must work without secrets."""
+_NOT_DRAINED = (f"/{HEALTH_SERVICE}/", f"/{REFLECTION_SERVICE}/")
 
 # --- metrics (one set per process, labelled by method) ---------------------------------------
 
@@ -158,8 +159,8 @@ class ErrorMappingInterceptor(grpc.aio.ServerInterceptor):
     ) -> grpc.RpcMethodHandler:
         handler = await continuation(handler_call_details)
         method = handler_call_details.method
-        if handler is None or method.startswith(f"/{HEALTH_SERVICE}/"):
-            return handler  # health Watch streams forever; keep it out of the drain count
+        if handler is None or method.startswith(_NOT_DRAINED):
+            return handler  # health Watch and reflection streams live as long as the client; never drain them
 
         def wrap_unary(behavior: Behavior) -> Behavior:
             async def wrapped(request: Any, context: grpc.aio.ServicerContext) -> Any:

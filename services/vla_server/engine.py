@@ -1,4 +1,7 @@
-"""The VLA serving core: validate → queue → dynamic batch → sample → split (DESIGN §1, §3).
+"""The VLA serving core: validate → queue → dynamic batch → normalise → sample → unnormalise → split.
+
+(DESIGN §1, §3.) Normalisation uses the stats a checkpoint carries (``services/vla_server/normalize.py``),
+so the server undoes exactly what training did; random-weight presets use the identity.
 
 One engine per device. The gRPC servicer and the openpi websocket both call the same engine,
 and so can any Python code in-process:
@@ -16,6 +19,7 @@ request gets alone. Requests whose deadline passed while queued are dropped befo
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import secrets
 import threading
@@ -33,6 +37,7 @@ from services.common import embodiment as emb
 from services.common.clients.vla import VlaMetadata, synthetic_observation
 from services.common.errors import UnavailableError, ValidationError
 from services.common.types import ActionChunk, Observation
+from services.vla_server.normalize import NormStats, load_norm_stats
 
 log = logging.getLogger(__name__)
 
@@ -123,6 +128,8 @@ class VlaEngine:
         config: batching and validation settings.
         checkpoint_id: reported in every answer and in metadata.
         preset: the preset name the model was built from.
+        norm: normalisation stats the model was trained with (state/force/tactile in, actions out);
+            None = identity (random-weight presets).
     """
 
     def __init__(
@@ -134,6 +141,7 @@ class VlaEngine:
         config: EngineConfig | None = None,
         checkpoint_id: str = "",
         preset: str = "",
+        norm: NormStats | None = None,
     ) -> None:
         self.model = model.eval()
         self.tokenizer = tokenizer
@@ -142,6 +150,7 @@ class VlaEngine:
         self.checkpoint_id = checkpoint_id
         self.preset = preset
         self.horizon = int(model.config.action_horizon)
+        self.norm = None if norm is None or _is_identity(norm) else norm
         self.model_calls = 0
         """Batched model calls served (warm-up excluded); tests compare it with the number of requests."""
         self.ready = False
@@ -185,7 +194,10 @@ class VlaEngine:
             checkpoint_id = f"{preset}-init-seed{seed}"
         model = model.to(device=device, dtype=_dtype(dtype, device))
         tokenizer = vla_model.make_tokenizer(model.config, path=_tokenizer_path(checkpoint))
-        return cls(model, tokenizer, device=device, config=config, checkpoint_id=checkpoint_id, preset=preset)
+        norm = load_norm_stats(checkpoint)
+        return cls(
+            model, tokenizer, device=device, config=config, checkpoint_id=checkpoint_id, preset=preset, norm=norm
+        )
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -392,12 +404,22 @@ class VlaEngine:
 
         with torch.inference_mode():
             inputs = ModelInputs.from_observations(list(obs), self.tokenizer, self.model.config, self.device)
+            if self.norm is not None:  # the units the model was trained in (training/demo_checkpoint.py)
+                inputs = dataclasses.replace(inputs, **{k: self._normalize(k, getattr(inputs, k)) for k in _SENSORS})
             noise = torch.stack([self.noise(s) for s in seeds]).to(self.device)
             out = self.model.sample_actions(inputs, noise=noise, num_steps=num_steps, return_aux=True)
             actions, counts = out if isinstance(out, tuple) else (out, None)
             actions_np = actions.detach().float().cpu().numpy()
+            if self.norm is not None:
+                actions_np = self.norm.unnormalize("actions", actions_np)
             counts_np = np.zeros((len(obs), 0), np.float32) if counts is None else counts.detach().float().cpu().numpy()
         return actions_np, counts_np
+
+    def _normalize(self, name: str, x: torch.Tensor) -> torch.Tensor:
+        assert self.norm is not None
+        mean = torch.as_tensor(self.norm.mean[name], device=x.device)
+        std = torch.as_tensor(self.norm.std[name], device=x.device)
+        return ((x.float() - mean) / std).to(x.dtype)
 
     def _compute(self, items: list[_Pending]) -> None:
         t0 = time.monotonic()
@@ -440,6 +462,13 @@ class VlaEngine:
             control_hz=emb.CONTROL_HZ,
             ablations={k: bool(getattr(cfg, k, False)) for k in ("no_force", "no_tactile", "no_copilot")},
         )
+
+
+_SENSORS = ("state", "force", "tactile")
+
+
+def _is_identity(norm: NormStats) -> bool:
+    return all(not norm.mean[k].any() and (norm.std[k] == 1).all() for k in (*_SENSORS, "actions"))
 
 
 def _dtype(name: str, device: str) -> torch.dtype:

@@ -157,3 +157,32 @@ def test_metadata_describes_the_embodiment(engine: VlaEngine) -> None:
     assert md.action_names == emb.ACTION_NAMES and md.horizon == emb.ACTION_HORIZON
     assert md.cameras == emb.VLA_CAMERAS and (md.image_height, md.image_width) == (224, 224)
     assert set(md.ablations) == {"no_force", "no_tactile", "no_copilot"}
+
+
+def test_checkpoint_norm_stats_wrap_the_model(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from services.vla_server.model import save_checkpoint
+    from services.vla_server.normalize import NormStats
+
+    base = make_engine(warmup=False)
+    rng = np.random.default_rng(0)
+    data = {
+        "state": rng.normal(0.3, 0.2, (64, emb.STATE_DIM)),
+        "force": rng.normal(2.0, 3.0, (64, emb.FORCE_DIM)),
+        "tactile": rng.normal(-1.0, 0.5, (64, emb.TACTILE_DIM)),
+        "actions": rng.normal(0.1, 0.4, (64, emb.ACTION_DIM)),
+    }
+    stats = NormStats.fit(data)
+    ckpt = save_checkpoint(base.model, tmp_path / "demo-ckpt", extra={"norm_stats": stats.to_json()})
+    served = VlaEngine.load(checkpoint=str(ckpt), config=EngineConfig(warmup=False))
+    assert served.checkpoint_id == "demo-ckpt" and served.norm is not None and base.norm is None
+
+    obs = synthetic_observation(4)
+    pre = Observation(
+        obs.images,
+        obs.prompt,
+        stats.normalize("state", obs.state),
+        stats.normalize("force", obs.force),
+        stats.normalize("tactile", obs.tactile),
+    )
+    expected = stats.unnormalize("actions", base.infer_blocking(pre, seed=9).actions)
+    np.testing.assert_allclose(served.infer_blocking(obs, seed=9).actions, expected, rtol=0, atol=1e-5)
