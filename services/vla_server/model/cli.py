@@ -52,6 +52,30 @@ def info(
         typer.echo(f"  {k:<12} {v:>15,}")
 
 
+@app.command("import-lerobot")
+def import_lerobot(
+    weights: str = typer.Argument(..., help="LeRobot PI0 model.safetensors"),
+    out: str = typer.Argument(..., help="checkpoint directory to write"),
+    preset: str = typer.Option("paper", "--preset"),
+) -> None:
+    """Convert published pi0 weights (LeRobot layout) into a MoDE-VLA checkpoint (MoDE from scratch)."""
+    from safetensors.torch import load_file
+
+    from services.vla_server.model.checkpoint import save_checkpoint
+    from services.vla_server.model.config import get_preset
+    from services.vla_server.model.lerobot_import import WeightImportError, import_lerobot_pi0
+
+    try:
+        model, report = import_lerobot_pi0(load_file(weights), get_preset(preset))
+    except WeightImportError as e:
+        typer.echo(str(e), err=True)
+        raise typer.Exit(1) from None
+    save_checkpoint(model, out, extra={"imported_from": weights, "padding": report.padding})
+    typer.echo(f"mapped {report.mapped} tensors, ignored {report.ignored}, fresh MoDE tensors {len(report.fresh)}")
+    for k, v in report.padding.items():
+        typer.echo(f"  {k}: {v}")
+
+
 @app.command()
 def presets() -> None:
     """List the registered presets."""

@@ -121,3 +121,22 @@ def test_broken_state_dict_names_every_bad_key():
     for k in [*gone, "model.paligemma_with_expert.some_new_thing.weight", V + "encoder.layers.0.mlp.fc1.weight"]:
         assert k in msg
     assert err.value.missing == sorted(gone) and len(err.value.unexpected) == 1 and len(err.value.mismatched) == 1
+
+
+def test_cli_import_lerobot(tmp_path):
+    from safetensors.torch import save_file
+    from typer.testing import CliRunner
+
+    from services.vla_server.model import load_checkpoint
+    from services.vla_server.model.cli import app
+
+    cfg = get_preset("tiny")
+    sd = synthetic_state_dict(cfg)
+    sd[P + "gemma_expert.lm_head.weight"] = sd[P + "gemma_expert.lm_head.weight"].clone()
+    save_file({k: v.contiguous().clone() for k, v in sd.items()}, str(tmp_path / "model.safetensors"))
+    res = CliRunner().invoke(
+        app, ["import-lerobot", str(tmp_path / "model.safetensors"), str(tmp_path / "ck"), "--preset", "tiny"]
+    )
+    assert res.exit_code == 0, res.output
+    model = load_checkpoint(tmp_path / "ck")
+    assert torch.equal(model.state_dict()["embed_tokens.weight"], sd[L + "embed_tokens.weight"])
