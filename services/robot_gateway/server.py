@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import logging
+import os
+import signal
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -59,22 +62,49 @@ def build_gateway(cfg: GatewayConfig, *, vla: bool = True, copilot: bool = True,
 
 
 def serve(cfg: GatewayConfig, host: str, port: int, grpc_port: int, grace_s: float = 5.0) -> None:
-    """Serve REST on ``port`` and Teleop gRPC on ``grpc_port`` until SIGINT/SIGTERM."""
+    """Serve REST on ``port`` and Teleop gRPC on ``grpc_port`` until SIGINT/SIGTERM, then stop cleanly."""
     import uvicorn
-    from grpc_health.v1 import health_pb2
 
     from services.robot_gateway.api import create_app
     from services.robot_gateway.grpc_teleop import start_grpc
 
-    gw = build_gateway(cfg)
-    grpc_server, bound = start_grpc(gw.core, grpc_port, host)
-    log.info("robot gateway %s: REST :%d, gRPC :%d, backend %s", cfg.robot_id, port, bound, cfg.backend)
+    # uvicorn restores the previous handlers and re-raises the signal it caught: make that a clean exit
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, _exit_cleanly)
+    gw = grpc_server = None
     try:
+        gw = build_gateway(cfg)
+        grpc_server, bound = start_grpc(gw.core, grpc_port, host)
+        log.info("robot gateway %s: REST :%d, gRPC :%d, backend %s", cfg.robot_id, port, bound, cfg.backend)
         uvicorn.run(create_app(gw.core), host=host, port=port, log_level="warning", access_log=False)
-    finally:  # uvicorn returns on SIGINT/SIGTERM: NOT_SERVING, stop the episode, then stop gRPC with grace
-        grpc_server.health.enter_graceful_shutdown()  # type: ignore[attr-defined]
-        for name in ("", "dexmode.v1.RobotGatewayService"):
-            grpc_server.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)  # type: ignore[attr-defined]
-        gw.close()
-        grpc_server.stop(grace_s).wait(grace_s + 1)
+    except SystemExit:
+        pass
+    finally:  # NOT_SERVING, stop the episode (its last tick logged), disconnect, then stop gRPC with grace
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        watchdog = threading.Timer(grace_s + 15.0, _force_exit)  # a stuck shutdown must not outlive its owner
+        watchdog.daemon = True
+        watchdog.start()
+        if grpc_server is not None:
+            _not_serving(grpc_server)
+        if gw is not None:
+            gw.close()
+        if grpc_server is not None:
+            grpc_server.stop(grace_s).wait(grace_s + 1)
         log.info("robot gateway stopped at %s", time.strftime("%H:%M:%S"))
+
+
+def _exit_cleanly(signum: int, frame: object) -> None:
+    raise SystemExit(0)
+
+
+def _force_exit() -> None:
+    log.error("shutdown took too long; exiting now")
+    os._exit(2)
+
+
+def _not_serving(server: object) -> None:
+    from grpc_health.v1 import health_pb2
+
+    hs = server.health  # type: ignore[attr-defined]
+    for name in ("", "dexmode.v1.RobotGatewayService"):
+        hs.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
