@@ -315,6 +315,7 @@ class OpenpiServer:
     async def start(self) -> int:
         from websockets.asyncio.server import serve
 
+        logging.getLogger("websockets").setLevel(logging.WARNING)  # not one INFO line per /healthz probe
         self._server = await serve(
             self._handler,
             self.host,

@@ -99,19 +99,23 @@ class VlaServer:
         )
         vla_pb2_grpc.add_VlaServiceServicer_to_server(self.servicer, self.grpc.server)
         self.port = await self.grpc.start([SERVICE_NAME])
-        if self.engine is None:
-            self.engine = await asyncio.get_running_loop().run_in_executor(None, self._loader)
-        await self.engine.start()
-        self.servicer.engine = self.engine
-        if self.config.openpi_port is not None:
-            self.openpi = OpenpiServer(
-                self.engine,
-                host=self.config.host,
-                port=self.config.openpi_port,
-                keymap=get_keymap(self.config.openpi_keymap),
-                token=self.config.token,
-            )
-            await self.openpi.start()
+        try:
+            if self.engine is None:
+                self.engine = await asyncio.get_running_loop().run_in_executor(None, self._loader)
+            await self.engine.start()
+            self.servicer.engine = self.engine
+            if self.config.openpi_port is not None:
+                self.openpi = OpenpiServer(
+                    self.engine,
+                    host=self.config.host,
+                    port=self.config.openpi_port,
+                    keymap=get_keymap(self.config.openpi_keymap),
+                    token=self.config.token,
+                )
+                await self.openpi.start()
+        except BaseException:
+            await self.stop(0)  # a model that fails to load must not leave the port open
+            raise
         await self.grpc.set_serving()
         log.info(
             "vla server SERVING",

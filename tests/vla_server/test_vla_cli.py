@@ -80,3 +80,11 @@ def test_serve_process_turns_serving_then_stops_cleanly_on_sigterm() -> None:
     messages = [rec["msg"] for rec in logs]
     assert "vla server SERVING" in messages and "vla server stopped" in messages
     assert all({"ts", "level", "logger", "msg", "service"} <= set(rec) for rec in logs)
+
+
+def test_serve_unknown_preset_fails_with_a_suggestion(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from services.vla_server.cli import app
+
+    monkeypatch.setenv("DEXMODE_LOG_FORMAT", "text")
+    result = CliRunner().invoke(app, ["--preset", "tinyy", "--port", "0", "--host", "127.0.0.1"])
+    assert result.exit_code == 1 and "did you mean ['tiny']" in result.output
