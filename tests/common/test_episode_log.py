@@ -168,3 +168,16 @@ def test_update_metadata_and_abort_status(redis_url: str, episode_id: str, cfg: 
         raise RuntimeError("episode crashed")
     meta = EpisodeReader(redis_url).metadata(episode_id)
     assert meta.status == "aborted" and meta.extra["success"] == "1" and float(meta.extra["score"]) == 0.25
+
+
+def test_hand_packed_xadd_is_exactly_what_redis_py_would_send(redis_url: str) -> None:
+    from services.common.episode_log.ops import _args, _resp
+
+    client = connect(redis_url)
+    conn = client.connection_pool.get_connection()
+    try:
+        for op in [("x", "dexmode:episode:e:frames", "12-0", b"\x00\r\n\xff" * 100), ("x", "k", "1-3", b"")]:
+            assert _resp(conn, op) == b"".join(conn.pack_command(*_args(op)))
+    finally:
+        client.connection_pool.release(conn)
+        client.close()

@@ -167,6 +167,8 @@ class EpisodeWriter:
 
     def update_metadata(self, **fields: str | int | float) -> None:
         """Set metadata fields (e.g. ``success=1``) through the same ordered, lossless path."""
+        if not fields:
+            return
         with self._lock:
             self._submit(("h", self._keys[0], _strings(fields)))
 
