@@ -33,6 +33,7 @@ DEAD_LETTERS = "rejected.log"
 def write_dead_letters(directory: Path, ops: list[Op]) -> None:
     """Keep ops Redis cannot take in order in ``rejected.log`` (same framing as the spill)."""
     log.error("episode log: %d op(s) could not be placed in order; kept in %s", len(ops), directory / DEAD_LETTERS)
+    directory.mkdir(parents=True, exist_ok=True)
     with open(directory / DEAD_LETTERS, "ab") as f:
         f.write(b"".join(frame_record(pack_op(op)) for op in ops))
 

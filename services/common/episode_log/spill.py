@@ -42,14 +42,14 @@ class SpillLog:
     ``commit`` by its drain thread alone; an internal lock guards the segment list between them.
 
     Args:
-        directory: the episode's spill directory (created when missing; leftover segments are kept).
+        directory: the episode's spill directory (created when the first record spills; leftover
+            segments in it are replayed first).
     """
 
     def __init__(self, directory: str | Path) -> None:
-        self.dir = Path(directory)
-        self.dir.mkdir(parents=True, exist_ok=True)
+        self.dir = Path(directory)  # created on the first spilled record, so a healthy episode leaves none
         self._mu = threading.Lock()
-        self._segments = sorted(self.dir.glob(f"*{SUFFIX}"))
+        self._segments = sorted(self.dir.glob(f"*{SUFFIX}")) if self.dir.is_dir() else []
         self._sizes = {p: p.stat().st_size for p in self._segments}
         self._live: Path | None = None  # the segment this instance appends to; leftovers are never appended
         self._tail_fd: int | None = None
@@ -83,6 +83,7 @@ class SpillLog:
                 path = self.dir / f"{seq:020d}{SUFFIX}"
                 if self._segments and path <= self._segments[-1]:
                     raise RuntimeError(f"spill order violated: {path.name} not newer than {self._segments[-1].name}")
+                self.dir.mkdir(parents=True, exist_ok=True)
                 self._tail_fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
                 self._segments.append(path)
                 self._sizes[path] = 0
@@ -97,6 +98,7 @@ class SpillLog:
             return
         path = self.dir / f"{first_seq:020d}{SUFFIX}"
         data = b"".join(frame_record(b) for b in bodies)
+        self.dir.mkdir(parents=True, exist_ok=True)
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         try:
             os.write(fd, data)
@@ -182,6 +184,8 @@ class SpillLog:
         self._peek_ends = []
 
     def _fsync_dir(self) -> None:
+        if not self.dir.is_dir():
+            return
         fd = os.open(self.dir, os.O_RDONLY)
         try:
             os.fsync(fd)
