@@ -28,10 +28,10 @@ class PolicyOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     copilot_hand: Literal["left", "right"] | None = None
     skill: Literal["hold", "rotate"] | None = None
-    axis: str | None = Field(None, pattern=r"^[xyz][+-]$")
-    chunk_threshold: int = Field(25, ge=1, le=10_000)
+    axis: str | None = Field(default=None, pattern=r"^[xyz][+-]$")
+    chunk_threshold: int = Field(default=25, ge=1, le=10_000)
     temporal_ensemble: bool = False
-    num_steps: int = Field(0, ge=0, le=100)
+    num_steps: int = Field(default=0, ge=0, le=100)
 
 
 class EpisodeCreate(BaseModel):
@@ -39,11 +39,11 @@ class EpisodeCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     task: str = Field(..., min_length=1, max_length=200)
-    instruction: str = Field("", max_length=2000)
+    instruction: str = Field(default="", max_length=2000)
     mode: Literal["autonomous", "teleop", "shared"] = "autonomous"
-    seed: int = Field(0, ge=0, le=2**63 - 1)
-    max_steps: int = Field(500, ge=1, le=10_000_000)
-    policy: PolicyOptions = Field(default_factory=PolicyOptions)
+    seed: int = Field(default=0, ge=0, le=2**63 - 1)
+    max_steps: int = Field(default=500, ge=1, le=10_000_000)
+    policy: PolicyOptions = Field(default_factory=lambda: PolicyOptions())
 
     def to_spec(self) -> EpisodeSpec:
         return EpisodeSpec(task=self.task, instruction=self.instruction, mode=self.mode, seed=self.seed,
@@ -52,7 +52,7 @@ class EpisodeCreate(BaseModel):
 
 class EstopBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    reason: str = Field("", max_length=500)
+    reason: str = Field(default="", max_length=500)
 
 
 def problem(status: int, title: str, detail: str, **extra: Any) -> JSONResponse:

@@ -45,7 +45,8 @@ class RedisSink:
     """
 
     def __init__(self, url: str, episode_id: str, spec: EpisodeSpec, robot_id: str = "", jpeg_quality: int = 85):
-        extra = {"robot_id": robot_id, "max_steps": spec.max_steps, "copilot_hand": spec.copilot_hand or ""}
+        extra: dict[str, str | int | float] = {"robot_id": robot_id, "max_steps": spec.max_steps}
+        extra["copilot_hand"] = spec.copilot_hand or ""
         self.writer = EpisodeWriter(url, episode_id, task=spec.task, instruction=spec.instruction, mode=spec.mode,
                                     seed=spec.seed, extra=extra)  # fmt: skip
         self.quality = jpeg_quality

@@ -27,7 +27,7 @@ def decode_teleop(msg: robot_pb2.TeleopCommand) -> tuple[dict[str, np.ndarray | 
     """Decode the groups that are set (shape and finiteness checked) and the pedals."""
     groups: dict[str, np.ndarray | None] = {}
     for name, dim in _GROUPS:
-        if not msg.HasField(name):
+        if not msg.HasField(name):  # type: ignore[arg-type]
             groups[name] = None
             continue
         groups[name] = decode_tensor(getattr(msg, name), name, shape=(dim,), finite=True).astype(np.float32)

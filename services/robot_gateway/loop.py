@@ -259,8 +259,8 @@ class ControlLoop:
                 self._release(side)
         for side in engaged - set(self._links):
             by_pedal = pedals is not None and pedals.pressed().get(side, False)
-            skill = pedals.skill if by_pedal else self.spec.skill
-            axis = pedals.axis if by_pedal else self.spec.axis
+            skill: str = pedals.skill if by_pedal else (self.spec.skill or "hold")
+            axis: str = pedals.axis if by_pedal else (self.spec.axis or "z+")
             if self.d.open_copilot is None:
                 continue
             link = CopilotLink(side, self.d.open_copilot(side, skill, axis), skill, axis, self.cfg.copilot_stale_s)
@@ -277,7 +277,7 @@ class ControlLoop:
         self.emit("copilot_release", side=side, commands=link.commands)
 
     def _hand_obs(self, side: str, state: RobotState, step: int) -> HandObservation:
-        sl = emb.hand_slice(side)
+        sl = emb.hand_slice(side)  # type: ignore[arg-type]
         link = self._links[side]
         return HandObservation(
             side, state.qpos[sl], self._last_sent[sl], state.tactile[emb.tactile_slice(side)],  # type: ignore[arg-type]

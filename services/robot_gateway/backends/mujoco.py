@@ -12,6 +12,7 @@ One ``send_command`` advances the physics by one control period (``substeps`` ph
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -19,6 +20,9 @@ import numpy as np
 from services.common import embodiment as emb
 from services.robot_gateway.backends.base import ClockSpec, JointLimits, RobotBackend, RobotState
 from services.robot_gateway.backends.registry import register_backend
+
+if TYPE_CHECKING:
+    from sim.simulator import Simulator
 
 
 def model_limits(model: mujoco.MjModel, max_delta: float) -> JointLimits:
@@ -52,7 +56,7 @@ class MujocoBackend(RobotBackend):
             raise ValueError(f"mujoco clock must be 'realtime' or 'lockstep', got {clock!r}")
         self.scene, self.max_delta = scene, max_delta
         self.clock = ClockSpec(mode=clock, control_hz=control_hz, lockstep_latency_ticks=lockstep_latency_ticks)
-        self.sim = None
+        self._sim: Simulator | None = None
         self.substeps = 0
         self._limits: JointLimits | None = None
         self._connected = False
@@ -62,22 +66,29 @@ class MujocoBackend(RobotBackend):
             return
         from sim.simulator import Simulator
 
-        self.sim = Simulator(self.scene)
-        self.substeps = max(1, round(1.0 / (self.clock.control_hz * self.sim.timestep)))
-        self._limits = model_limits(self.sim.model, self.max_delta)
+        self._sim = sim = Simulator(self.scene)
+        self.substeps = max(1, round(1.0 / (self.clock.control_hz * sim.timestep)))
+        self._limits = model_limits(sim.model, self.max_delta)
         self._connected = True
 
+    @property
+    def sim(self) -> Simulator:
+        """The simulator (connected backends only)."""
+        if self._sim is None:
+            raise RuntimeError("mujoco backend not connected")
+        return self._sim
+
     def disconnect(self) -> None:
-        if self.sim is not None:
-            self.sim.close()
-        self.sim, self._connected = None, False
+        if self._sim is not None:
+            self._sim.close()
+        self._sim, self._connected = None, False
 
     def _state(self) -> RobotState:
-        s = self.sim.state()  # type: ignore[union-attr]
+        s = self.sim.state()
         return RobotState(s.qpos, s.qvel, s.force, s.tactile, s.time)
 
     def reset(self, seed: int = 0) -> RobotState:
-        self.sim.reset(seed)  # type: ignore[union-attr]
+        self.sim.reset(seed)
         return self._state()
 
     def read_state(self) -> RobotState:
@@ -86,7 +97,7 @@ class MujocoBackend(RobotBackend):
     def send_command(self, target: np.ndarray) -> np.ndarray:
         lim = self.limits()
         sent = np.clip(np.asarray(target, dtype=np.float32), lim.lower, lim.upper)
-        self.sim.step(sent, self.substeps)  # type: ignore[union-attr]
+        self.sim.step(sent, self.substeps)
         return sent
 
     def limits(self) -> JointLimits:
@@ -95,7 +106,7 @@ class MujocoBackend(RobotBackend):
         return self._limits
 
     def render(self, cameras: Sequence[str], height: int, width: int) -> Mapping[str, np.ndarray]:
-        return self.sim.render(list(cameras), height, width)  # type: ignore[union-attr]
+        return self.sim.render(list(cameras), height, width)
 
     def info(self) -> dict[str, object]:
         return {**super().info(), "scene": self.scene, "substeps": self.substeps}
