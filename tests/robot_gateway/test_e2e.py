@@ -59,11 +59,17 @@ class System:
         procs.wait_grpc_serving(f"127.0.0.1:{self.vla_port}", self.vla)
         self.gw.start()
         procs.wait_http_ready(f"http://127.0.0.1:{self.port}/readyz", self.gw)
-        self.copilot_ok = True
+        self.copilot_ok, self.skill = True, "hold"
         try:
             procs.wait_grpc_serving(f"127.0.0.1:{self.cop_port}", self.copilot, timeout=60)
         except (RuntimeError, TimeoutError):
             self.copilot_ok = False
+            return
+        from services.common.clients.copilot import CopilotClient
+
+        with CopilotClient(f"127.0.0.1:{self.cop_port}") as c:
+            names = [k.name for k in c.list_skills()]
+        self.skill = "hold" if "hold" in names else names[0]  # the shipped skills; hold is the task's default
 
     def stop(self) -> None:
         self.http.close()
@@ -148,12 +154,13 @@ def test_trigger_engages_copilot_for_the_configured_hand(system: System) -> None
     if not system.copilot_ok:
         pytest.skip(f"copilot server did not start:\n{system.copilot.tail(800)}")
     before = len(system.received())
-    eid = system.episode(task="tabletop_pick", policy={"skill": "hold"})
+    eid = system.episode(task="tabletop_pick", policy={"skill": system.skill})
     wait_until(lambda: system.http.get(f"/v1/episodes/{eid}").json()["metrics"]["copilot_ticks"] > 40, timeout=40)
     system.stop_episode(eid)
     frames, events = read(eid)
     engage = next(e for e in events if e.kind == "copilot_engage")
     assert engage.payload["side"] == "right" and engage.payload["by"] == "trigger"
+    assert engage.payload["skill"] == system.skill
     after = [f for f in frames if f.step > engage.step + 5]
     assert after and all(f.hand_source[1] == "copilot" and f.trigger == 1.0 for f in after)
     got = system.received()[before:]
@@ -164,7 +171,7 @@ def test_trigger_engages_copilot_for_the_configured_hand(system: System) -> None
 def test_kill9_copilot_while_engaged_holds_the_hand_and_resumes(system: System) -> None:
     if not system.copilot_ok:
         pytest.skip("copilot server did not start")
-    eid = system.episode(task="tabletop_pick")
+    eid = system.episode(task="tabletop_pick", policy={"skill": system.skill})
     wait_until(lambda: system.http.get(f"/v1/episodes/{eid}").json()["metrics"]["copilot_ticks"] > 20, timeout=40)
     system.copilot.kill9()
     time.sleep(0.5)
