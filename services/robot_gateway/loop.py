@@ -86,7 +86,9 @@ class ControlLoop:
         self._stop = threading.Event()
         self._posted: deque[tuple[str, dict[str, Any]]] = deque()
         self._image_every = max(1, round(clock.control_hz / cfg.image_hz)) if cfg.image_hz > 0 else 0
-        self._copilot_every = max(1, round(clock.control_hz / deps.copilot_hz))
+        self._copilot_period = 1.0 / deps.copilot_hz
+        self._copilot_next: dict[str, float] = {}
+        """Per engaged hand, the robot time of its next copilot observation (the copilot's own rate)."""
         self._thread = threading.Thread(target=self._run, name=f"loop-{episode_id}", daemon=True)
 
     # --- lifecycle ------------------------------------------------------------------------------
@@ -246,8 +248,11 @@ class ControlLoop:
         targets = {}
         for side in engaged:
             link = self._links.get(side)
-            if link is not None and (step % self._copilot_every == 0 or link.commands == 0):
+            due = self._copilot_next.get(side, -1.0)
+            if link is not None and (state.time + 1e-9 >= due or link.commands == 0):
                 link.push(self._hand_obs(side, state, step))
+                base = due if due >= 0 else state.time  # keep the copilot's grid; re-anchor when far behind
+                self._copilot_next[side] = max(base, state.time - self._copilot_period) + self._copilot_period
             for kind, fields in _drain(link):
                 self.emit(kind, **fields)
             targets[side] = link.target() if link is not None else None
@@ -271,6 +276,7 @@ class ControlLoop:
 
     def _release(self, side: str) -> None:
         link = self._links.pop(side)
+        self._copilot_next.pop(side, None)
         link.close(timeout=0.0)  # the thread ends on its own; never wait on the network here
         for kind, fields in _drain(link):
             self.emit(kind, **fields)
