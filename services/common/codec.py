@@ -64,7 +64,7 @@ def decode_tensor(
         raise DecodeError(
             f"{field}.data", f"{len(msg.data)} bytes do not match shape {list(dims)} of {msg.dtype} ({n * dt.itemsize})"
         )
-    if shape is not None and (len(shape) != len(dims) or any(s is not None and s != d for s, d in zip(shape, dims))):
+    if shape is not None and (len(shape) != len(dims) or any(s is not None and s != d for s, d in zip(shape, dims, strict=True))):
         want = ["*" if s is None else s for s in shape]
         raise DecodeError(f"{field}.shape", f"expected {want}, got {list(dims)}")
     arr = np.frombuffer(msg.data, dtype=dt).reshape(dims).astype(dt.newbyteorder("="), copy=True)
