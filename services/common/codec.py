@@ -64,13 +64,17 @@ def decode_tensor(
         raise DecodeError(
             f"{field}.data", f"{len(msg.data)} bytes do not match shape {list(dims)} of {msg.dtype} ({n * dt.itemsize})"
         )
-    if shape is not None and (len(shape) != len(dims) or any(s is not None and s != d for s, d in zip(shape, dims, strict=True))):
+    if shape is not None and not _shape_matches(shape, dims):
         want = ["*" if s is None else s for s in shape]
         raise DecodeError(f"{field}.shape", f"expected {want}, got {list(dims)}")
     arr = np.frombuffer(msg.data, dtype=dt).reshape(dims).astype(dt.newbyteorder("="), copy=True)
     if finite and arr.dtype.kind == "f" and not np.isfinite(arr).all():
         raise DecodeError(field, "contains NaN or Inf")
     return arr
+
+
+def _shape_matches(want: Sequence[int | None], dims: tuple[int, ...]) -> bool:
+    return len(want) == len(dims) and all(w is None or w == d for w, d in zip(want, dims, strict=True))
 
 
 def encode_image(rgb: np.ndarray, encoding: str = "raw", quality: int = 90) -> tensor_pb2.Image:
