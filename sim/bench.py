@@ -51,16 +51,27 @@ def inhand_steps_per_s(threads: int, num_envs: int = 64, steps: int = 40, obj: s
 
 
 def raw_steps_per_s(num_envs: int = 64, steps: int = 40, obj: str = "tennis") -> float:
-    """The same models stepped by a bare ``mj_step(m, d, substeps)`` loop on one thread."""
+    """The same models and the same PD targets stepped by a bare ``ctrl = q; mj_step(m, d, substeps)``
+    loop on one thread (targets precomputed from the same random actions as the env run)."""
     from sim.envs.config import InHandConfig
     from sim.envs.inhand import InHandVecEnv
 
     env = InHandVecEnv(InHandConfig(obj=obj, num_envs=num_envs, num_threads=1))
     env.reset(seed=0)
-    k = env.cfg.substeps
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (steps + 1, num_envs, env.num_actions))
+    q, targets = env.targets.copy(), []
+    for a in acts:
+        q = np.clip(q + env.cfg.action_scale * a, env.q_lo, env.q_hi)
+        targets.append(q)
+    k, pairs = env.cfg.substeps, list(zip(env.models, env.datas, strict=True))
+    for i, (m, d) in enumerate(pairs):
+        d.ctrl[:] = targets[0][i]
+        mujoco.mj_step(m, d, k)
     t = time.perf_counter()
-    for _ in range(steps):
-        for m, d in zip(env.models, env.datas, strict=True):
+    for q in targets[1:]:
+        for i, (m, d) in enumerate(pairs):
+            d.ctrl[:] = q[i]
             mujoco.mj_step(m, d, k)
     rate = steps * num_envs / (time.perf_counter() - t)
     env.close()

@@ -182,8 +182,8 @@ def hand_body(side: str, pos: str = "0 0 0", orient: str = "", camera: str = "")
         f'<geom name="{side}_palm" class="hand_link" type="box" pos="{_v(0.048, t * 0.011, 0)}" '
         f'size="{_v(0.048, 0.029, h)}"/>'
         # the heel of the palm (thenar/hypothenar pads): keeps a resting object from rolling off the wrist
-        f'<geom name="{side}_palm_heel" class="hand_link" fromto="{_v(0.014, -0.036, 0.008, 0.014, 0.036, 0.008)}" '
-        'size="0.012"/>'
+        f'<geom name="{side}_palm_heel" class="hand_link" fromto="{_v(0.016, -0.034, 0.008, 0.016, 0.034, 0.008)}" '
+        'size="0.016"/>'
         f'<site name="{side}_palm_center" pos="{_v(0.055, 0, h)}" size="0.004" rgba="0.3 1 0.3 1"/>'
     )
     fingers = _thumb(side, t) + "".join(_finger(side, f, t) for f in emb.FINGERS[1:])

@@ -30,6 +30,7 @@ class ObjectSpec:
         shape: ``sphere`` (one sphere geom) or ``apple`` (a union of spheres inside a visual ellipsoid).
         shell: inertia factor, ``I = shell·m·r²`` (2/3 thin shell, 2/5 solid ball).
         rgba: colour.
+        com_max: largest plausible CoM offset per axis, m (caps the randomization).
     """
 
     name: str
@@ -39,11 +40,12 @@ class ObjectSpec:
     shape: Literal["sphere", "apple", "box", "cylinder"] = "sphere"
     shell: float = 0.4
     rgba: str = "0.9 0.9 0.9 1"
+    com_max: float = 0.005
 
 
 OBJECTS: Final[dict[str, ObjectSpec]] = {
-    "pingpong": ObjectSpec("pingpong", 0.020, 0.0027, 0.6, shell=2 / 3, rgba="1 0.55 0.1 1"),
-    "tennis": ObjectSpec("tennis", 0.033, 0.058, 0.9, shell=0.55, rgba="0.8 0.95 0.2 1"),
+    "pingpong": ObjectSpec("pingpong", 0.020, 0.0027, 0.6, shell=2 / 3, rgba="1 0.55 0.1 1", com_max=0.001),
+    "tennis": ObjectSpec("tennis", 0.033, 0.058, 0.9, shell=0.55, rgba="0.8 0.95 0.2 1", com_max=0.002),
     "apple": ObjectSpec("apple", 0.041, 0.180, 0.7, shape="apple", shell=0.4, rgba="0.75 0.1 0.1 1"),
     "cube": ObjectSpec("cube", 0.025, 0.10, 0.8, shape="box", rgba="0.2 0.4 0.9 1"),
     "can": ObjectSpec("can", 0.033, 0.20, 0.6, shape="cylinder", rgba="0.7 0.7 0.75 1"),

@@ -15,7 +15,7 @@ class DomainRandConfig:
         scale: object scale factor (geometry; mass is randomized separately).
         mass: object mass multiplier.
         friction: object sliding-friction multiplier.
-        com: max CoM offset per axis, m.
+        com: max CoM offset per axis, m (capped per object by ``ObjectSpec.com_max``).
         gravity: gravity magnitude, m/s².
         gravity_tilt: max tilt of the gravity vector from −z, rad.
         kp: hand PD stiffness multiplier (per joint).
@@ -74,8 +74,8 @@ HOLD_REWARDS: Final = RewardScales(rot=0.0, still=1.0, linvel=-0.3, work=-0.05, 
 class PerturbConfig:
     """Random external wrenches on the object (``xfrc_applied``), redrawn every ``interval_s``.
 
-    Force magnitude is uniform in [0, force·m·g], torque magnitude in [0, torque] N·m, each in a
-    random direction, and active with probability ``prob`` per interval.
+    Force magnitude is uniform in [0, force·m·g] N, torque magnitude in [0, torque·m·g·r] N·m
+    (r the object radius), each in a random direction, active with probability ``prob``.
     """
 
     force: float = 0.0
@@ -138,7 +138,7 @@ PRESETS: Final[dict[str, InHandConfig]] = {
     "rotate_z+": InHandConfig(axis="z+"),
     "rotate_z-": InHandConfig(axis="z-"),
     "hold": InHandConfig(
-        task="hold", rewards=HOLD_REWARDS, perturb=PerturbConfig(force=0.5, torque=0.005, interval_s=0.5, prob=0.5)
+        task="hold", rewards=HOLD_REWARDS, perturb=PerturbConfig(force=0.5, torque=0.5, interval_s=0.5, prob=0.5)
     ),
 }
 """Named presets; ``get_config("rotate_z-").replace(obj="apple")`` for a variant."""

@@ -234,7 +234,7 @@ class InHandVecEnv:
                 if ok:
                     break
             self.targets[i] = q
-            self.q_grasp[i] = q
+            self.q_grasp[i] = d.qpos[self.idx.hand_qpos]  # the settled grasp, not the squeezing targets
             self.rest[i] = rest
             self.radius[i] = self.spec.radius * scale
             self._views[i][5][:] = 0.0
@@ -244,7 +244,8 @@ class InHandVecEnv:
         """Write one draw of the domain randomization into env ``i``'s model; returns the scale."""
         dr, b, idx = self.cfg.dr, self._base, self.idx
         s, mass = rng.uniform(*dr.scale), rng.uniform(*dr.mass)
-        fr, com = rng.uniform(*dr.friction), rng.uniform(-dr.com, dr.com, size=3)
+        c = min(dr.com, self.spec.com_max)  # a 5 mm offset is plausible in an apple, not in a ping-pong ball
+        fr, com = rng.uniform(*dr.friction), rng.uniform(-c, c, size=3)
         g = self._base.geoms
         m.geom_size[g] = b.size * s
         m.geom_pos[g] = b.pos * s
@@ -279,7 +280,8 @@ class InHandVecEnv:
         f = _unit(self._rng.normal(size=(n, 3))) * self._rng.uniform(0, 1, (n, 1))
         t = _unit(self._rng.normal(size=(n, 3))) * self._rng.uniform(0, 1, (n, 1))
         mg = self.dr[due, :1] * self.spec.mass * 9.81
-        self.wrench[due] = np.concatenate([f * p.force * mg, t * p.torque], 1) * on[:, None]
+        r = self.radius[due, None]
+        self.wrench[due] = np.concatenate([f * p.force * mg, t * p.torque * mg * r], 1) * on[:, None]
 
     def _push_history(self) -> None:
         cur = np.concatenate([self._unscale(self.q), self._unscale(self.targets)], 1)

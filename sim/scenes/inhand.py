@@ -35,8 +35,33 @@ AXES: Final[dict[str, tuple[float, float, float]]] = {
 }
 """Commanded rotation axes in the world frame; ``z+`` is counter-clockwise seen from above."""
 
-CURL: Final[dict[str, float]] = {"pingpong": 1.6, "tennis": 1.3, "apple": 1.1}
-"""How far the default grasp closes the fingers per object (a smaller object needs a tighter cup)."""
+
+@dataclass(frozen=True)
+class GraspSpec:
+    """Default grasp of one object: where it is dropped and how the hand closes on it.
+
+    Attributes:
+        back: drop point behind the MCP line, in object radii (the fingers then push it into
+            the heel of the palm, where it settles).
+        curl: multiplier of ``hand.DEFAULT_GRASP`` for the four fingers.
+        fan: how far the fingers spread (index toward the thumb, ring/pinky away).
+        thumb: (cmc_fe sweep, cmc_aa lift, mcp_fe = ip curl), rad.
+    """
+
+    back: float = 0.5
+    curl: float = 2.0
+    fan: float = 0.0
+    thumb: tuple[float, float, float] = (0.2, 0.8, 0.8)
+
+
+GRASPS: Final[dict[str, GraspSpec]] = {
+    "pingpong": GraspSpec(curl=2.0, fan=0.0, thumb=(0.2, 1.2, 0.8)),
+    "tennis": GraspSpec(curl=2.0, fan=1.0),
+    "apple": GraspSpec(curl=1.6, fan=1.0),
+}
+"""Found by a grid search: the most fingertips on the object while it stays in the hand at 0.6×
+its friction (tennis and ping-pong: four fingertips, apple: three and the thumb)."""
+_FAN: Final = {"index_mcp_aa": 0.2, "ring_mcp_aa": -0.15, "pinky_mcp_aa": -0.3, "pinky_cmc": 0.3}
 
 
 def axis_vector(axis: str) -> np.ndarray:
@@ -47,23 +72,21 @@ def axis_vector(axis: str) -> np.ndarray:
 
 
 def rest_position(spec: ObjectSpec, scale: float = 1.0) -> np.ndarray:
-    """World position of the object centre resting on the palm."""
+    """World position where the object is dropped onto the palm at reset."""
     r = spec.radius * scale
-    return HAND_POS + np.array([0.094 - 0.8 * r, 0.0, hand.PALM_HALF_THICKNESS + r + 0.001])
-
-
-SPREAD: Final[dict[str, float]] = {"pingpong": 0.0, "tennis": 0.5, "apple": 1.0}
-"""How far the default grasp fans the fingers out (index toward the thumb, ring/pinky away)."""
-_FAN: Final = {"index_mcp_aa": 0.2, "ring_mcp_aa": -0.15, "pinky_mcp_aa": -0.3, "pinky_cmc": 0.3}
+    back = GRASPS.get(spec.name, GraspSpec()).back
+    return HAND_POS + np.array([0.094 - back * r, 0.0, hand.PALM_HALF_THICKNESS + r + 0.001])
 
 
 def grasp_pose(obj: str) -> np.ndarray:
     """The default 22 hand-joint targets for ``obj`` (contract order), inside the joint ranges."""
-    k, fan = CURL.get(obj, 1.0), SPREAD.get(obj, 0.0)
+    g = GRASPS.get(obj, GraspSpec())
+    thumb = {"thumb_cmc_fe": g.thumb[0], "thumb_cmc_aa": g.thumb[1], "thumb_mcp_fe": g.thumb[2], "thumb_ip": g.thumb[2]}
     q = []
     for s in emb.HAND_JOINT_SUFFIXES:
         spec = hand.JOINT_SPECS[s]
-        q.append(np.clip(hand.DEFAULT_GRASP[s] * k + fan * _FAN.get(s, 0.0), spec.lo, spec.hi))
+        v = thumb.get(s, hand.DEFAULT_GRASP[s] * g.curl + g.fan * _FAN.get(s, 0.0))
+        q.append(np.clip(v, spec.lo, spec.hi))
     return np.array(q)
 
 
@@ -71,7 +94,7 @@ def inhand_xml(obj: str, scale: float = 1.0) -> str:
     """MJCF of the in-hand scene for object ``obj`` at ``scale``."""
     spec = get_object(obj)
     p = rest_position(spec, scale)
-    cam = '<camera name="inhand" pos="0.32 -0.22 0.47" xyaxes="0.57 0.82 0 -0.42 0.29 0.86" fovy="45"/>'
+    cam = '<camera name="inhand" pos="0.23 -0.143 0.405" xyaxes="0.57 0.82 0 -0.42 0.29 0.86" fovy="45"/>'
     return f"""<mujoco model="inhand_{obj}">
 <compiler angle="radian" autolimits="true"/>
 <option timestep="{INHAND_TIMESTEP}" integrator="implicitfast" cone="pyramidal" impratio="10"
@@ -174,11 +197,13 @@ def sample_grasp(
     settle_s: float = 0.4,
     attempts: int = 8,
     upright: float | None = None,
+    squeeze: float = 0.12,
 ) -> tuple[np.ndarray, bool]:
     """Sample a grasp and keep it only if stable; returns (the hand targets used, stable).
 
     Each attempt opens the hand, drops the object onto the palm with a random orientation,
-    closes the fingers on the noisy targets and lets it settle. The last attempt uses no noise.
+    closes the fingers on the noisy targets, then holds them where they stopped plus at most
+    ``squeeze`` rad further, and lets it settle. The last attempt uses no noise.
     ``upright`` (rad) samples a random yaw with at most that tilt instead of a uniform orientation
     (for objects with a natural resting side, e.g. the apple).
     """
@@ -196,11 +221,16 @@ def sample_grasp(
         for a in np.linspace(0.1, 1.0, 10):  # close the fingers over the first half of the settle time
             data.ctrl[:] = a * q
             mujoco.mj_step(model, data, max(1, nstep // 20))
-        mujoco.mj_step(model, data, nstep // 2)
+        mujoco.mj_step(model, data, nstep // 4)
+        # relax: hold where the fingers stopped plus a bounded squeeze (a gentle, repeatable grip)
+        qa = data.qpos[idx.hand_qpos]
+        q = qa + np.clip(q - qa, -squeeze, squeeze)
+        data.ctrl[:] = q
+        mujoco.mj_step(model, data, nstep // 4)
         pos = data.qpos[idx.obj_qpos][:3]
         speed = np.linalg.norm(data.qvel[idx.obj_dof][:3])
         spin = np.linalg.norm(data.qvel[idx.obj_dof][3:])
-        if not dropped(pos, radius) and speed < 0.05 and spin < 1.0 and np.linalg.norm(pos[:2] - rest[:2]) < 0.015:
+        if not dropped(pos, radius) and speed < 0.05 and spin < 1.0 and np.linalg.norm(pos[:2] - rest[:2]) < 0.045:
             return q, True
     return q, False
 
