@@ -5,6 +5,8 @@ It has no physics and no cameras, so the loop's own overhead can be measured in 
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+
 import numpy as np
 
 from services.common import embodiment as emb
@@ -39,6 +41,9 @@ class NullBackend(RobotBackend):
         self._limits = nominal_limits(max_delta)
         self._q = self._limits.center().copy()
         self._zeros63 = np.zeros(emb.STATE_DIM, dtype=np.float32)
+        self._zeros_f = np.zeros(emb.FORCE_DIM, dtype=np.float32)
+        self._zeros_t = np.zeros(emb.TACTILE_DIM, dtype=np.float32)
+        self._black: dict[tuple[int, int], np.ndarray] = {}
         self._time = 0.0
         self._connected = False
         self.received: list[np.ndarray] = []
@@ -60,7 +65,7 @@ class NullBackend(RobotBackend):
         return self.read_state()
 
     def read_state(self) -> RobotState:
-        return RobotState(self._q, self._zeros63, np.zeros(emb.FORCE_DIM), np.zeros(emb.TACTILE_DIM), self._time)
+        return RobotState(self._q, self._zeros63, self._zeros_f, self._zeros_t, self._time)
 
     def send_command(self, target: np.ndarray) -> np.ndarray:
         sent = np.clip(np.asarray(target, dtype=np.float32), self._limits.lower, self._limits.upper)
@@ -72,3 +77,11 @@ class NullBackend(RobotBackend):
 
     def limits(self) -> JointLimits:
         return self._limits
+
+    def render(self, cameras: Sequence[str], height: int, width: int) -> Mapping[str, np.ndarray]:
+        """Black frames (one shared read-only array per size): no cameras on an ideal robot."""
+        key = (int(height), int(width))
+        if key not in self._black:
+            self._black[key] = np.zeros((height, width, 3), dtype=np.uint8)
+            self._black[key].flags.writeable = False
+        return {c: self._black[key] for c in cameras}
