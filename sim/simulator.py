@@ -137,7 +137,7 @@ def _id(m: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
 
 def _sensor_index(m: mujoco.MjModel, names: tuple[str, ...] | list[str], dim: int) -> np.ndarray:
     """sensordata addresses for ``names`` (``dim`` values each); −1 where a sensor is absent."""
-    out = []
+    out: list[int] = []
     for n in names:
         s = _id(m, mujoco.mjtObj.mjOBJ_SENSOR, n)
         out.extend(range(m.sensor_adr[s], m.sensor_adr[s] + dim) if s >= 0 else [-1] * dim)

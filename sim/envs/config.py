@@ -55,19 +55,21 @@ class RewardScales:
     """``_reward_rot``: angular velocity about the target axis (rad/s), clipped to ±rot_clip."""
     still: float = 0.0
     """``_reward_still``: exp(−|v|/0.02 − |ω|/0.5), for the hold task."""
+    grasp: float = 0.0
+    """``_reward_grasp``: fraction of the 5 fingertips pressing the object (|f| > 0.3 N), for hold."""
     linvel: float = -0.3
     """``_cost_linvel``: ‖v_object‖₁ (m/s)."""
     work: float = -0.05
     """``_cost_work``: Σ|τ·q̇| over the hand joints (W)."""
     torque: float = -0.1
     """``_cost_torque``: ‖τ‖² over the hand joints (N²·m²)."""
-    pose_diff: float = -0.1
+    pose_diff: float = -0.01
     """``_cost_pose_diff``: ‖q − q_grasp‖² (rad²) from the episode's initial grasp."""
     drop: float = -10.0
     """``_cost_drop``: 1 on the step the object leaves the hand (the episode then terminates)."""
 
 
-HOLD_REWARDS: Final = RewardScales(rot=0.0, still=1.0, linvel=-0.3, work=-0.05, torque=-0.1, pose_diff=-0.3)
+HOLD_REWARDS: Final = RewardScales(rot=0.0, still=1.0, grasp=0.2, linvel=-0.3, work=-0.05, torque=-0.1, pose_diff=-0.1)
 
 
 @dataclass(frozen=True)

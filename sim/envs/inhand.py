@@ -29,7 +29,9 @@ from sim.scenes import inhand as ih
 
 NUM_ACTIONS: Final = emb.HAND_DOF
 PRIV_DIM: Final = 19
-TERMS: Final = ("rot", "still", "linvel", "work", "torque", "pose_diff", "drop")
+TERMS: Final = ("rot", "still", "grasp", "linvel", "work", "torque", "pose_diff", "drop")
+GRASP_FORCE: Final = 0.3
+"""N: a fingertip reading above this (plus its own weight) counts as pressing the object."""
 
 
 def obs_dim(cfg: InHandConfig) -> int:
@@ -139,6 +141,7 @@ class InHandVecEnv:
         return {
             "rot": np.clip(rot_vel, -c, c),
             "still": np.exp(-np.linalg.norm(v, axis=1) / 0.02 - w / 0.5),
+            "grasp": (np.linalg.norm(self.tips.reshape(-1, 5, 6)[:, :, :3], axis=2) > GRASP_FORCE).mean(axis=1),
             "linvel": np.abs(v).sum(axis=1),
             "work": np.abs(self.tau * self.dq).sum(axis=1),
             "torque": (self.tau**2).sum(axis=1),

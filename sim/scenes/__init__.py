@@ -5,6 +5,7 @@ spec = get_scene("inhand/apple"); model = mujoco.MjModel.from_xml_string(spec.xm
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Final
@@ -50,7 +51,7 @@ def _inhand_reset(obj: str) -> Callable[[mujoco.MjModel, mujoco.MjData, np.rando
 SCENES: Final[dict[str, SceneSpec]] = {
     "tabletop": SceneSpec("tabletop", tabletop_xml, reset_tabletop),
     **{
-        f"inhand/{o}": SceneSpec(f"inhand/{o}", lambda o=o: inhand.inhand_xml(o), _inhand_reset(o), obj=o)
+        f"inhand/{o}": SceneSpec(f"inhand/{o}", functools.partial(inhand.inhand_xml, o), _inhand_reset(o), obj=o)
         for o in ("pingpong", "tennis", "apple")
     },
 }

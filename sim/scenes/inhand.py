@@ -170,7 +170,7 @@ def upright_quat(rng: np.random.Generator, max_tilt: float) -> np.ndarray:
     return quat_mul(qt, qz)
 
 
-def dropped(obj_pos: np.ndarray, radius: float) -> np.ndarray:
+def dropped(obj_pos: np.ndarray, radius: float | np.ndarray) -> np.ndarray:
     """True where the object left the hand: below the palm surface or > 12 cm from the palm centre.
 
     Args:

@@ -89,7 +89,12 @@ def test_reward_terms_by_hand() -> None:
     e.dq[0, :2] = [2.0, 1.0]
     e.q[:] = e.q_grasp
     e.q[1, 3] += 0.1
+    e.tips[:] = 0.0
+    e.tips[0, 2] = 1.0  # thumb fz
+    e.tips[0, 6 + 1] = -0.5  # index fy
+    e.tips[1, 12] = 0.2  # middle fx: below the threshold
     t = e.reward_terms(np.array([0.3, -2.0]), np.array([False, True]))
+    np.testing.assert_allclose(t["grasp"], [0.4, 0.0])
     np.testing.assert_allclose(t["rot"], [0.3, -0.5])  # clipped at rot_clip
     np.testing.assert_allclose(t["linvel"], [0.35, 0.0])
     np.testing.assert_allclose(t["work"], [0.5 * 2.0 + 0.2 * 1.0, 0.0])
