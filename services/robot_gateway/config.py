@@ -22,14 +22,24 @@ class TaskSpec:
     copilot_hand: str | None = "right"
     skill: str = "hold"
     axis: str = "z+"
+    success: str | None = None
+    """``lift``: an object rose >= 5 cm; ``rotate``: turned >= 2π without a drop; None: not judged."""
+
+    def judge(self, metrics: dict[str, float]) -> bool | None:
+        """Success from the backend's task metrics; None when the task or the backend cannot tell."""
+        if self.success == "lift" and "max_object_lift_m" in metrics:
+            return metrics["max_object_lift_m"] >= 0.05
+        if self.success == "rotate" and "rotation_rad" in metrics:
+            return abs(metrics["rotation_rad"]) >= 2 * 3.141592653589793 and not metrics.get("dropped", 0.0)
+        return None
 
 
 TASKS: dict[str, TaskSpec] = {
-    "tabletop_pick": TaskSpec("tabletop", "right", "hold", "z+"),
-    "tabletop_pick_left": TaskSpec("tabletop", "left", "hold", "z+"),
-    "tabletop_rotate": TaskSpec("tabletop", "right", "rotate", "z+"),
-    "inhand_rotate": TaskSpec("inhand/tennis", "right", "rotate", "z+"),
-    "idle": TaskSpec("tabletop", None, "hold", "z+"),
+    "tabletop_pick": TaskSpec("tabletop", "right", "hold", "z+", "lift"),
+    "tabletop_pick_left": TaskSpec("tabletop", "left", "hold", "z+", "lift"),
+    "tabletop_rotate": TaskSpec("tabletop", "right", "rotate", "z+", None),
+    "inhand_rotate": TaskSpec("inhand/tennis", "right", "rotate", "z+", "rotate"),
+    "idle": TaskSpec("tabletop", None, "hold", "z+", None),
 }
 """Named tasks; an episode names one and may override its copilot options."""
 

@@ -13,9 +13,9 @@ from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
-from services.common.errors import ConflictError, NotFoundError
+from services.common.errors import ConflictError, NotFoundError, ValidationError
 from services.robot_gateway.backends.base import RobotBackend
-from services.robot_gateway.config import EpisodeSpec, GatewayConfig
+from services.robot_gateway.config import EpisodeSpec, GatewayConfig, task_spec
 from services.robot_gateway.loop import ControlLoop, LoopDeps, OpenCopilot
 from services.robot_gateway.scheduler import InferFn
 from services.robot_gateway.sinks import EpisodeSink, MemorySink, TeeSink
@@ -99,6 +99,10 @@ class GatewayCore:
                 raise ConflictError("e-stop is engaged; POST /v1/estop/reset first")
             if not self.backend.connected:
                 raise ConflictError("the robot backend is not connected")
+            scene = self.backend.info().get("scene")
+            if scene and task_spec(spec.task).scene != scene:
+                raise ValidationError("task", f"{spec.task!r} runs in scene {task_spec(spec.task).scene!r}; "
+                                      f"this robot serves {scene!r}")  # fmt: skip
             eid = time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:8]
             view = MemorySink(keep=200)
             sink: EpisodeSink = view

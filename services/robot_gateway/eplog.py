@@ -75,6 +75,8 @@ class RedisSink:
         kind, payload = log_kind(kind, fields)
         try:
             self.writer.append_event(Event(kind, step, payload, time.time(), self._sim_time))
+            if kind == "stop" and payload.get("success") is not None:
+                self.writer.update_metadata(success=int(bool(payload["success"])))
         except Exception as exc:
             self._failed("event", exc)
 

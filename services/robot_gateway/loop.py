@@ -25,7 +25,7 @@ from services.common.types import HandObservation, Observation
 from services.robot_gateway import arbiter
 from services.robot_gateway.backends.base import RobotBackend, RobotState
 from services.robot_gateway.chunks import ChunkBuffer
-from services.robot_gateway.config import EpisodeSpec, GatewayConfig
+from services.robot_gateway.config import EpisodeSpec, GatewayConfig, task_spec
 from services.robot_gateway.copilot_link import CopilotLink, StreamFn
 from services.robot_gateway.pacing import Pacer
 from services.robot_gateway.safety import SafetyLayer
@@ -75,6 +75,8 @@ class ControlLoop:
         self.step = 0
         self.status = "pending"
         self.reason = ""
+        self.success: bool | None = None
+        self.task_metrics: dict[str, float] = {}
         self._links: dict[str, CopilotLink] = {}
         self._trig_on = False
         self._had_vla = False
@@ -167,7 +169,14 @@ class ControlLoop:
             self._release(side)
         if self.scheduler is not None:
             self.scheduler.stop(timeout=0.5)
-        self.emit("stop", status=self.status, reason=self.reason, steps=self.step, summary=self.stats.summary())
+        try:
+            with self.d.backend_lock:
+                self.task_metrics = self.d.backend.task_metrics()
+        except Exception as exc:  # a backend that cannot measure: no verdict
+            log.warning("task metrics: %s", exc)
+        self.success = task_spec(self.spec.task).judge(self.task_metrics)
+        self.emit("stop", status=self.status, reason=self.reason, steps=self.step, success=self.success,
+                  task=self.task_metrics, summary=self.stats.summary())  # fmt: skip
         self.d.sink.close()
 
     def _overrun(self, late_s: float) -> None:
@@ -319,7 +328,8 @@ class ControlLoop:
     def snapshot(self) -> dict[str, Any]:
         """Status for ``GET /v1/episodes/{id}``."""
         return {"id": self.id, "status": self.status, "reason": self.reason, "step": self.step,
-                "spec": self.spec.to_dict(), "metrics": self.stats.summary(self.scheduler)}  # fmt: skip
+                "success": self.success, "task": self.task_metrics, "spec": self.spec.to_dict(),
+                "metrics": self.stats.summary(self.scheduler)}  # fmt: skip
 
 
 def _drain(link: CopilotLink | None) -> list[tuple[str, dict[str, Any]]]:

@@ -48,3 +48,13 @@ def test_trigger_threshold_and_latch() -> None:
     assert arbiter.engaged_hands("autonomous", True, None, {}) == set()
     assert arbiter.engaged_hands("autonomous", False, "left", {"right": True}) == set()  # pedals: teleop only
     assert arbiter.engaged_hands("shared", True, "left", {"right": True}) == {"left", "right"}
+
+
+def test_task_success_is_judged_from_named_metrics() -> None:
+    from services.robot_gateway.config import task_spec
+
+    pick, rot, idle = task_spec("tabletop_pick"), task_spec("inhand_rotate"), task_spec("idle")
+    assert pick.judge({"max_object_lift_m": 0.06}) is True and pick.judge({"max_object_lift_m": 0.01}) is False
+    assert pick.judge({}) is None and idle.judge({"max_object_lift_m": 1.0}) is None
+    assert rot.judge({"rotation_rad": -6.5, "dropped": 0.0}) is True
+    assert rot.judge({"rotation_rad": 6.5, "dropped": 1.0}) is False and rot.judge({"rotation_rad": 3.0}) is False

@@ -128,6 +128,10 @@ class RobotBackend(abc.ABC):
         """Camera frames ``[H, W, 3]`` uint8 by name; backends without cameras return black frames."""
         return {c: np.zeros((height, width, 3), dtype=np.uint8) for c in cameras}
 
+    def task_metrics(self) -> dict[str, float]:
+        """Named task measurements since the last reset (sim: object lift, in-hand rotation, drop); {} if none."""
+        return {}
+
     @property
     def connected(self) -> bool:
         return getattr(self, "_connected", False)

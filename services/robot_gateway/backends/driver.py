@@ -77,8 +77,11 @@ class ReferenceDriver:
         while not self._stop.is_set():
             with self._lock:
                 if self._target is not None:
-                    self.backend.send_command(self._target)
-                    self.ticks += 1
+                    try:
+                        self.backend.send_command(self._target)
+                        self.ticks += 1
+                    except Exception:  # a servo loop keeps running; the error is in the driver's log
+                        log.exception("servo step failed")
             nxt += dt
             time.sleep(max(0.0, nxt - time.perf_counter()))
 

@@ -59,6 +59,9 @@ class MujocoBackend(RobotBackend):
         self._sim: Simulator | None = None
         self.substeps = 0
         self._limits: JointLimits | None = None
+        self._objects = np.zeros(0, dtype=int)
+        self._z0 = np.zeros(0)
+        self._max_lift = 0.0
         self._connected = False
 
     def connect(self) -> None:
@@ -69,6 +72,9 @@ class MujocoBackend(RobotBackend):
         self._sim = sim = Simulator(self.scene)
         self.substeps = max(1, round(1.0 / (self.clock.control_hz * sim.timestep)))
         self._limits = model_limits(sim.model, self.max_delta)
+        names = [sim.model.body(i).name for i in range(sim.model.nbody)]
+        self._objects = np.array([i for i, n in enumerate(names) if n.startswith("obj_")], dtype=int)
+        self._z0 = sim.data.xpos[self._objects, 2].copy()
         self._connected = True
 
     @property
@@ -89,6 +95,8 @@ class MujocoBackend(RobotBackend):
 
     def reset(self, seed: int = 0) -> RobotState:
         self.sim.reset(seed)
+        self._z0 = self.sim.data.xpos[self._objects, 2].copy()
+        self._max_lift = 0.0
         return self._state()
 
     def read_state(self) -> RobotState:
@@ -98,6 +106,9 @@ class MujocoBackend(RobotBackend):
         lim = self.limits()
         sent = np.clip(np.asarray(target, dtype=np.float32), lim.lower, lim.upper)
         self.sim.step(sent, self.substeps)
+        if self._objects.size:
+            lift = float((self.sim.data.xpos[self._objects, 2] - self._z0).max())
+            self._max_lift = max(self._max_lift, lift)
         return sent
 
     def limits(self) -> JointLimits:
@@ -107,6 +118,16 @@ class MujocoBackend(RobotBackend):
 
     def render(self, cameras: Sequence[str], height: int, width: int) -> Mapping[str, np.ndarray]:
         return self.sim.render(list(cameras), height, width)
+
+    def task_metrics(self) -> dict[str, float]:
+        """``max_object_lift_m`` (tabletop objects over their start height); in-hand: ``rotation_rad``, ``dropped``."""
+        out: dict[str, float] = {}
+        if self._objects.size:
+            out["max_object_lift_m"] = round(self._max_lift, 4)
+        if self.sim.spec.obj is not None:
+            out["rotation_rad"] = round(self.sim.rotation("z+"), 4)
+            out["dropped"] = float(self.sim.dropped())
+        return out
 
     def info(self) -> dict[str, object]:
         return {**super().info(), "scene": self.scene, "substeps": self.substeps}
