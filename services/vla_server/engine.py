@@ -189,8 +189,9 @@ class VlaEngine:
             checkpoint_id = _checkpoint_id(checkpoint)
             preset = getattr(model.config, "name", "") or preset
         else:
-            torch.manual_seed(seed)  # same preset + seed → same weights on every replica
-            model = vla_model.build_model(preset, **overrides)
+            with torch.random.fork_rng(devices=[]):  # leave the caller's global RNG alone
+                torch.manual_seed(seed)  # same preset + seed → same weights on every replica
+                model = vla_model.build_model(preset, **overrides)
             checkpoint_id = f"{preset}-init-seed{seed}"
         model = model.to(device=device, dtype=_dtype(dtype, device))
         tokenizer = vla_model.make_tokenizer(model.config, path=_tokenizer_path(checkpoint))
