@@ -81,6 +81,7 @@ class ControlLoop:
         self._trig_on = False
         self._had_vla = False
         self._pedals: Any = None
+        self._misses = getattr(deps.backend, "deadline_misses", 0)
         self._frames: dict[str, np.ndarray] = {}
         """The newest logged camera frames, for the operator's feedback."""
         self._last_sent = np.zeros(emb.STATE_DIM, dtype=np.float32)
@@ -181,7 +182,7 @@ class ControlLoop:
 
     def _overrun(self, late_s: float) -> None:
         self.stats.overruns += 1
-        if self.stats.should_log_overrun():
+        if self.stats.should_log("overrun"):
             self.emit("overrun", late_ms=round(late_s * 1e3, 3), total=self.stats.overruns)
 
     # --- one tick -------------------------------------------------------------------------------
@@ -206,6 +207,11 @@ class ControlLoop:
                 if rep.held:
                     self.emit("safety_hold", reason=rep.reason)
             sent = np.asarray(backend.send_command(sent), dtype=np.float32)
+            misses = getattr(backend, "deadline_misses", 0)  # hardware: commands applied late by the robot
+            if misses > self._misses:
+                self._misses = misses
+                if self.stats.should_log("deadline_miss"):
+                    self.emit("deadline_miss", total=misses)
             if self._image_every and step % self._image_every == 0:
                 images = self._log_images(state, step, images)
         self._last_sent, self._last_state = sent, state

@@ -28,7 +28,7 @@ class LoopStats:
         self.sources: dict[str, Counter[str]] = {"left": Counter(), "right": Counter()}
         self.events: Counter[str] = Counter()
         self.started = time.monotonic()
-        self._last_overrun_log = -1e9
+        self._last_log: dict[str, float] = {}
 
     def tick(self, hand_sources: tuple[str, str], copilot: bool, seconds: float, cpu_s: float = 0.0) -> None:
         self.ticks += 1
@@ -45,11 +45,11 @@ class LoopStats:
     def count_event(self, kind: str) -> None:
         self.events[kind] += 1
 
-    def should_log_overrun(self, every_s: float = 1.0) -> bool:
-        """Overruns are always counted but logged as events at most once per ``every_s``."""
+    def should_log(self, kind: str, every_s: float = 1.0) -> bool:
+        """Overruns and deadline misses are always counted but logged as events at most once per ``every_s``."""
         now = time.monotonic()
-        if now - self._last_overrun_log >= every_s:
-            self._last_overrun_log = now
+        if now - self._last_log.get(kind, -1e9) >= every_s:
+            self._last_log[kind] = now
             return True
         return False
 
