@@ -142,7 +142,11 @@ class ChunkScheduler:
         aligned = buffer.push(res.chunk, arrival, ms)
         self.stats.chunks += 1
         self.stats.latencies_ms.append(ms)
-        events = [("chunk", {"obs_step": aligned.start, "arrival": arrival, "latency_ms": round(ms, 3)})]
+        chunk = res.chunk
+        info = {"obs_step": aligned.start, "arrival": arrival, "latency_ms": round(ms, 3),
+                "server_ms": round(chunk.server_ms, 3), "checkpoint_id": chunk.checkpoint_id,
+                "expert_counts": [int(x) for x in chunk.expert_counts]}  # MoE routing telemetry  # fmt: skip
+        events = [("chunk", info)]
         if not self.alive:
             self.alive = True
             events.append(("vla_restored", {"latency_ms": ms}))
