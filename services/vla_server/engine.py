@@ -116,6 +116,7 @@ class _Pending:
     t_enqueue: float
     future: asyncio.Future[InferResult] | None = None
     result: InferResult | None = field(default=None, repr=False)
+    error: Exception | None = None
 
 
 class VlaEngine:
@@ -326,6 +327,8 @@ class VlaEngine:
         """One request alone, bypassing the queue (a batch of one on the engine's worker thread)."""
         item = self._pending(obs, seed, num_steps, None)
         self._executor.submit(self._compute, [item]).result()
+        if item.error is not None:
+            raise item.error
         assert item.result is not None
         return item.result.chunk
 
@@ -378,17 +381,38 @@ class VlaEngine:
         for item in live:
             groups.setdefault(item.num_steps, []).append(item)
         for group in groups.values():
+            if len(group) == 1:
+                await self._run_alone(group[0], loop)
+                continue
             try:
                 await loop.run_in_executor(self._executor, self._compute, group)
-            except Exception as exc:
-                log.exception("model call failed", extra={"batch_size": len(group)})
+            except Exception:
+                # Isolate the culprit: one bad request must not fail the robots batched with it.
+                log.exception("batched model call failed; retrying its requests one by one")
                 for item in group:
-                    if item.future is not None and not item.future.done():
-                        item.future.set_exception(exc)
+                    await self._run_alone(item, loop)
                 continue
-            for item in group:
-                if item.future is not None and not item.future.done() and item.result is not None:
-                    item.future.set_result(item.result)
+            self._resolve(group)
+
+    async def _run_alone(self, item: _Pending, loop: asyncio.AbstractEventLoop) -> None:
+        try:
+            await loop.run_in_executor(self._executor, self._compute, [item])
+        except Exception as exc:
+            log.exception("model call failed")
+            if item.future is not None and not item.future.done():
+                item.future.set_exception(exc)
+            return
+        self._resolve([item])
+
+    @staticmethod
+    def _resolve(items: list[_Pending]) -> None:
+        for item in items:
+            if item.future is None or item.future.done():
+                continue
+            if item.error is not None:
+                item.future.set_exception(item.error)
+            elif item.result is not None:
+                item.future.set_result(item.result)
 
     # --- compute (worker thread) -----------------------------------------------------------
 
@@ -433,6 +457,11 @@ class VlaEngine:
         infer_ms = 1e3 * (t1 - t0)
         INFER_MS.observe(infer_ms)
         for k, item in enumerate(items):
+            if not np.isfinite(actions[k]).all():  # this request alone; its batch-mates are unaffected
+                item.error = ValidationError(
+                    "observation", "the model produced non-finite actions for this input (state/force/tactile scale?)"
+                )
+                continue
             queue_ms = 1e3 * (t0 - item.t_enqueue)
             QUEUE_MS.observe(queue_ms)
             total_ms = 1e3 * (t1 - item.t_enqueue)

@@ -186,3 +186,19 @@ def test_checkpoint_norm_stats_wrap_the_model(tmp_path) -> None:  # type: ignore
     )
     expected = stats.unnormalize("actions", base.infer_blocking(pre, seed=9).actions)
     np.testing.assert_allclose(served.infer_blocking(obs, seed=9).actions, expected, rtol=0, atol=1e-5)
+
+
+def test_a_diverging_request_fails_alone_and_its_batch_mates_are_served() -> None:
+    engine = make_engine(max_batch=4, max_queue_delay_ms=50.0)
+    good = synthetic_observation(0)
+    # Finite but absurd joint values make the untrained model's output overflow to Inf/NaN.
+    bad = Observation(good.images, good.prompt, np.full(emb.STATE_DIM, 3e38, np.float32), good.force, good.tactile)
+
+    async def burst():  # type: ignore[no-untyped-def]
+        reqs = [engine.submit(good, seed=1), engine.submit(bad, seed=2), engine.submit(good, seed=3)]
+        return await asyncio.gather(*reqs, return_exceptions=True)
+
+    ok1, failed, ok3 = _run(engine, burst)
+    assert isinstance(failed, ValidationError) and "non-finite" in str(failed)
+    assert ok1.chunk.actions.shape == ok3.chunk.actions.shape == (50, 64)
+    assert ok1.timing.batch_size == 3 and engine.model_calls == 1
