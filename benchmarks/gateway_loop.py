@@ -138,6 +138,9 @@ def main() -> None:
     ap.add_argument("--skip-e2e", action="store_true")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    from services.robot_gateway.server import SWITCH_INTERVAL_S
+
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # as the gateway process runs
     res: dict[str, object] = {"tick_overhead": tick_overhead(args.ticks, args.clock)}
     if not args.skip_e2e:
         res["end_to_end"] = end_to_end(args.seconds)

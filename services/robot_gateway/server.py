@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -15,6 +16,7 @@ from services.robot_gateway.config import EpisodeSpec, GatewayConfig
 from services.robot_gateway.core import GatewayCore
 
 log = logging.getLogger(__name__)
+SWITCH_INTERVAL_S = 0.001
 
 
 @dataclass
@@ -68,6 +70,8 @@ def serve(cfg: GatewayConfig, host: str, port: int, grpc_port: int, grace_s: flo
     from services.robot_gateway.api import create_app
     from services.robot_gateway.grpc_teleop import start_grpc
 
+    # a busy background thread (log drain, HTTP) must not hold the GIL for 5 ms while a tick waits
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     # uvicorn restores the previous handlers and re-raises the signal it caught: make that a clean exit
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, _exit_cleanly)
