@@ -23,6 +23,7 @@ one from JSON with ``--openpi-keymap``). A key is looked up literally first (ope
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import hmac
 import http
@@ -367,7 +368,8 @@ class OpenpiServer:
                     obs, seed, steps = self.keymap.observation(unpackb(message))
                     result = await self.engine.submit(obs, seed=seed, num_steps=steps)
                 except Exception as exc:
-                    await self._fail(ws, exc)
+                    with contextlib.suppress(ConnectionClosed):
+                        await self._fail(ws, exc)
                     return
                 timing = result.timing
                 server_timing = {
