@@ -74,3 +74,15 @@ def test_hardware_without_a_driver_is_unavailable(tmp_path) -> None:
     b = HardwareBackend(address=f"unix:{tmp_path}/none.sock", connect_timeout_s=0.3)
     with pytest.raises(UnavailableError, match="no robot driver"):
         b.connect()
+
+
+def test_mujoco_renders_from_any_thread_one_episode_after_another() -> None:
+    import threading
+
+    with make_backend("mujoco", clock="lockstep") as b:
+        shapes: list[tuple[int, ...]] = []
+        for _ in range(2):  # each episode has its own loop thread; the GL context must follow
+            t = threading.Thread(target=lambda: shapes.append(b.render(["head_left"], 64, 64)["head_left"].shape))
+            t.start()
+            t.join()
+        assert shapes == [(64, 64, 3), (64, 64, 3)]

@@ -114,3 +114,39 @@ def test_estop_holds_until_reset(policy: ScriptedPolicy) -> None:
     wait_until(lambda: sink.frames[-1].hand_sources == ("vla", "vla"), timeout=5)
     loop.stop()
     assert loop.join(5)
+
+
+def test_lockstep_on_the_sim_is_deterministic_with_a_fixed_latency() -> None:
+    runs = []
+    for _ in range(2):
+        backend = make_backend("mujoco", clock="lockstep", lockstep_latency_ticks=3)
+        backend.connect()
+        sink = MemorySink(keep=1000)
+        deps = LoopDeps(backend, sink, ScriptedPolicy(latency_s=0.01))
+        loop = ControlLoop("det", spec(max_steps=80, seed=5), GatewayConfig(image_hz=0), deps)
+        loop.start()
+        assert loop.join(60) and loop.status == "completed"
+        backend.disconnect()
+        runs.append(np.stack([f.command for f in sink.frames]))
+    assert runs[0].shape == (80, emb.ACTION_DIM) and np.array_equal(runs[0], runs[1])
+
+
+def test_robot_lost_mid_episode_fails_the_episode_with_a_fault() -> None:
+    from services.robot_gateway.backends.hardware import HardwareBackend
+
+    backend = HardwareBackend(spawn="null", request_timeout_s=0.5)
+    backend.connect()
+    sink = MemorySink()
+    loop = ControlLoop("lost", spec(mode="teleop", max_steps=100_000), GatewayConfig(), LoopDeps(backend, sink))
+    loop.start()
+    wait_until(lambda: loop.step > 10)
+    backend._proc.kill()  # the robot driver dies
+    assert loop.join(10) and loop.status == "failed"
+    assert kinds(sink)[-2:] == ["fault", "stop"] and "driver" in loop.reason
+    backend.disconnect()
+
+
+def test_temporal_ensembling_runs_and_blends(policy: ScriptedPolicy) -> None:
+    loop, _, sink = run_loop(spec(max_steps=80, chunk_threshold=45, temporal_ensemble=True), policy)
+    assert loop.join(10) and loop.status == "completed"
+    assert {f.hand_sources for f in list(sink.frames)[10:]} == {("vla", "vla")}

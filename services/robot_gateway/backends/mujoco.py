@@ -12,6 +12,7 @@ One ``send_command`` advances the physics by one control period (``substeps`` ph
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
 import mujoco
@@ -69,7 +70,10 @@ class MujocoBackend(RobotBackend):
             return
         from sim.simulator import Simulator
 
-        self._sim = sim = Simulator(self.scene)
+        # An EGL context is current to one thread: every GL call (render, close) runs on this one,
+        # whichever thread (one per episode) calls render.
+        self._gl = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mujoco-gl")
+        self._sim = sim = self._gl.submit(Simulator, self.scene).result()
         self.substeps = max(1, round(1.0 / (self.clock.control_hz * sim.timestep)))
         self._limits = model_limits(sim.model, self.max_delta)
         names = [sim.model.body(i).name for i in range(sim.model.nbody)]
@@ -86,7 +90,8 @@ class MujocoBackend(RobotBackend):
 
     def disconnect(self) -> None:
         if self._sim is not None:
-            self._sim.close()
+            self._gl.submit(self._sim.close).result()
+            self._gl.shutdown()
         self._sim, self._connected = None, False
 
     def _state(self) -> RobotState:
@@ -117,7 +122,7 @@ class MujocoBackend(RobotBackend):
         return self._limits
 
     def render(self, cameras: Sequence[str], height: int, width: int) -> Mapping[str, np.ndarray]:
-        return self.sim.render(list(cameras), height, width)
+        return self._gl.submit(self.sim.render, list(cameras), height, width).result()
 
     def task_metrics(self) -> dict[str, float]:
         """``max_object_lift_m`` (tabletop objects over their start height); in-hand: ``rotation_rad``, ``dropped``."""
