@@ -57,6 +57,9 @@ def _stats(ts: list[float]) -> dict[str, float]:
     return {"p50": statistics.median(ts), "p90": ts[min(len(ts) - 1, int(round(0.9 * (len(ts) - 1))))]}
 
 
+CLOCK = time.perf_counter
+
+
 def timeit(fns: dict[str, Callable[[], object]], iters: int, warmup: int, cuda: bool) -> dict[str, dict[str, float]]:
     """Time several variants round-robin, so background load hits them all alike; ms per call."""
     for fn in fns.values():
@@ -67,11 +70,11 @@ def timeit(fns: dict[str, Callable[[], object]], iters: int, warmup: int, cuda: 
         for name, fn in fns.items():
             if cuda:
                 torch.cuda.synchronize()
-            t0 = time.perf_counter()
+            t0 = CLOCK()
             fn()
             if cuda:
                 torch.cuda.synchronize()
-            ts[name].append((time.perf_counter() - t0) * 1e3)
+            ts[name].append((CLOCK() - t0) * 1e3)
     return {k: _stats(v) for k, v in ts.items()}
 
 
@@ -96,7 +99,10 @@ def peak_mem_mb(cuda: bool) -> float:
 
 
 def run(args: argparse.Namespace) -> dict:
+    global CLOCK
     cuda = args.device == "cuda"
+    if args.clock == "process" and not cuda:
+        CLOCK = time.process_time  # CPU time of this (single-threaded) process: robust to a busy machine
     if not cuda:
         torch.set_num_threads(args.threads)
     cfg = get_preset(args.preset)
@@ -104,6 +110,7 @@ def run(args: argparse.Namespace) -> dict:
     it, wu, steps = args.iters, args.warmup, args.steps
     out: dict = {"preset": args.preset, "device": args.device, "batch": args.batch, "steps": steps}
     out["threads"] = torch.get_num_threads() if not cuda else None
+    out["clock"] = "wall" if cuda else args.clock
     if cuda:
         out["gpu"] = torch.cuda.get_device_name()
         torch.backends.cuda.matmul.allow_tf32 = True
@@ -179,6 +186,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1, help="CPU threads (set explicitly: shared cores)")
     p.add_argument("--fp32", action="store_true", help="CUDA: time fp32 instead of bf16")
     p.add_argument("--no-variants", dest="variants", action="store_false", help="CUDA: skip graph/compile")
+    p.add_argument("--clock", default="wall", choices=["wall", "process"], help="CPU: wall or process CPU time")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     res = run(args)

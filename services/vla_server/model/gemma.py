@@ -57,11 +57,19 @@ def apply_rope(
     return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], dim=-1).to(x.dtype)
 
 
+def mask_bias(mask: Bool[Tensor, "*b q k"], dtype: torch.dtype) -> Float[Tensor, "*b q k"]:
+    """Additive attention bias: 0 where visible, the dtype's lowest value where not (faster than bool)."""
+    return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill_(~mask, torch.finfo(dtype).min)
+
+
 def attention(
-    q: Float[Tensor, "b h q d"], k: Float[Tensor, "b kv k d"], v: Float[Tensor, "b kv k d"], mask: Bool[Tensor, "b q k"]
+    q: Float[Tensor, "b h q d"],
+    k: Float[Tensor, "b kv k d"],
+    v: Float[Tensor, "b kv k d"],
+    bias: Float[Tensor, "b q k"],
 ) -> Float[Tensor, "b q hd"]:
-    """Scaled dot-product attention with GQA; ``mask[b, i, j]`` = query i may see key j."""
-    out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None], enable_gqa=k.shape[1] != q.shape[1])
+    """Scaled dot-product attention with GQA; ``bias`` from :func:`mask_bias` (every row sees a key)."""
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias[:, None], enable_gqa=k.shape[1] != q.shape[1])
     return out.transpose(1, 2).flatten(2)
 
 
@@ -152,6 +160,7 @@ class MixtureTransformer(nn.Module):
         xs = [x for _, x in streams]
         new_cache: KVCache = []
         tables = rope_tables(positions, self.vlm.cfg.head_dim, self.rope_theta)
+        bias = mask_bias(mask, xs[0].dtype)
         for i in range(self.vlm.cfg.depth):
             blocks = [cast(GemmaBlock, stack.layers[i]) for stack, _ in streams]
             parts = [blk.qkv(x) for blk, x in zip(blocks, xs, strict=True)]
@@ -165,7 +174,7 @@ class MixtureTransformer(nn.Module):
             if cache is not None:
                 k = torch.cat([cache[i][0], k], dim=2)
                 v = torch.cat([cache[i][1], v], dim=2)
-            out = attention(q, k, v, mask)
+            out = attention(q, k, v, bias)
             chunks = out.split(lengths, dim=1)
             xs = [blk.finish(x, a) for blk, x, a in zip(blocks, xs, chunks, strict=True)]
         outs = iter([stack.norm(x) for (stack, _), x in zip(streams, xs, strict=True)])

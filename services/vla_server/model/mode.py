@@ -29,7 +29,7 @@ from torch import Tensor, nn
 
 from services.common import embodiment as emb
 from services.vla_server.model.config import MoDEConfig, ModelConfig
-from services.vla_server.model.gemma import RMSNorm
+from services.vla_server.model.gemma import RMSNorm, mask_bias
 
 ARM_SIDE_DIMS: tuple[int, ...] = (
     *range(emb.ARM.start, emb.ARM.stop),
@@ -245,8 +245,8 @@ class MoDE(nn.Module):
         v = torch.cat([ctx.v_prefix, self._heads(self.v_proj(hs)), ctx.v], dim=2)
         n_sensor = ctx.tokens.shape[1]
         key_mask = torch.cat([ctx.prefix_mask, ctx.prefix_mask.new_ones(b, h + n_sensor)], dim=1)
-        mask = key_mask[:, None, None, :]  # every sensor token sees every valid key
-        a = F.scaled_dot_product_attention(ctx.q, k, v, attn_mask=mask).transpose(1, 2).flatten(2)
+        bias = mask_bias(key_mask[:, None, None, :], ctx.q.dtype)  # every sensor token sees every valid key
+        a = F.scaled_dot_product_attention(ctx.q, k, v, attn_mask=bias).transpose(1, 2).flatten(2)
         x = ctx.tokens + self.o_proj(a)
         z, stats = self.moe(self.moe_norm(x))
         parts, i = [], 0
