@@ -107,8 +107,10 @@ class CopilotLink:
                 if self._stop.is_set():
                     return
                 raise ConnectionError("stream ended by the server")
-            except Exception as exc:  # the stream broke: report once per outage, back off, reopen
+            except Exception as exc:  # the stream broke: hold at once, report once per outage, back off, reopen
                 done.set()
+                with self._lock:
+                    self._latest = None
                 if self._stop.is_set():
                     return
                 self.up = False

@@ -93,7 +93,9 @@ def test_trigger_engages_copilot_for_the_configured_hand_and_copilot_outage_hold
     assert np.all(lh[-1] > lh[0])
     cop.down = True
     wait_until(lambda: "copilot_lost" in kinds(sink), timeout=5)
-    wait_until(lambda: sink.frames[-1].hand_sources == ("hold", "vla"), timeout=5)
+    lost = next(s for k, s, _ in sink.events if k == "copilot_lost")
+    wait_until(lambda: loop.step > lost + 3)
+    assert [f.hand_sources for f in list(sink.frames) if f.step > lost][:3] == [("hold", "vla")] * 3
     cop.down = False
     wait_until(lambda: sink.frames[-1].hand_sources == ("copilot", "vla"), timeout=5)
     loop.stop()
