@@ -145,6 +145,7 @@ class MixtureTransformer(nn.Module):
         positions: Int[Tensor, "b q"],
         cache: KVCache | None = None,
         return_cache: bool = False,
+        need_output: bool = True,
     ) -> MixtureOutput:
         """Run the present streams through every layer.
 
@@ -154,6 +155,8 @@ class MixtureTransformer(nn.Module):
             positions: RoPE positions of the query tokens.
             cache: per-layer K/V of tokens already processed (the prefix), reused read-only.
             return_cache: return this call's per-layer K/V (used to cache the prefix).
+            need_output: with ``return_cache``, False skips the last layer's attention/MLP and the final norm,
+                whose output only MoDE reads (pi0 itself needs just the prefix K/V).
         """
         streams = [(s, x) for s, x in ((self.vlm, prefix), (self.expert, suffix)) if x is not None]
         lengths = [x.shape[1] for _, x in streams]
@@ -171,6 +174,8 @@ class MixtureTransformer(nn.Module):
             k = apply_rope(k, positions, self.rope_theta, tables)
             if return_cache:
                 new_cache.append((k, v))
+                if not need_output and i == self.vlm.cfg.depth - 1:
+                    return MixtureOutput(prefix=None, suffix=None, cache=new_cache)
             if cache is not None:
                 k = torch.cat([cache[i][0], k], dim=2)
                 v = torch.cat([cache[i][1], v], dim=2)

@@ -131,9 +131,10 @@ class ModeVLA(nn.Module):
         p_emb, p_pad, p_ar = self.embed_prefix(inputs)
         mask = make_attn_mask(p_pad, p_ar)
         positions = torch.cumsum(p_pad.long(), dim=1) - 1
-        out = self.backbone(p_emb, None, mask, positions, return_cache=True)
-        assert out.prefix is not None and out.cache is not None
-        return PrefixCache(kv=out.cache, pad=p_pad, mode=self._mode_context(out.prefix, p_pad, inputs))
+        out = self.backbone(p_emb, None, mask, positions, return_cache=True, need_output=self.mode is not None)
+        assert out.cache is not None
+        ctx = self._mode_context(out.prefix, p_pad, inputs) if out.prefix is not None else None
+        return PrefixCache(kv=out.cache, pad=p_pad, mode=ctx)
 
     def denoise_step(
         self, inputs: ModelInputs, cache: PrefixCache, x_t: Tensor, t: Tensor
