@@ -145,6 +145,7 @@ class VlaServer:
             self.engine.ready = False  # /healthz answers 503 from now on
         if self.grpc is not None:
             await self.grpc.shutdown(grace_s)
+        self.servicer.close()
         if self.openpi is not None:
             await self.openpi.stop()
         if self.engine is not None:

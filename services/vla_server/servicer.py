@@ -6,13 +6,15 @@ interceptor in :mod:`services.common.grpc_server`.
 
 from __future__ import annotations
 
+import asyncio
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import grpc
 
 from services.common.codec import encode_tensor
 from services.common.errors import ValidationError
-from services.common.proto_gen.dexmode.v1 import vla_pb2, vla_pb2_grpc
+from services.common.proto_gen.dexmode.v1 import tensor_pb2, vla_pb2, vla_pb2_grpc
 from services.common.types import Observation
 from services.vla_server.engine import VlaEngine
 
@@ -21,11 +23,26 @@ DEFAULT_MAX_REQUEST_BYTES = 8 << 20
 
 
 class VlaServicer(vla_pb2_grpc.VlaServiceServicer):
-    """``dexmode.v1.VlaService`` over one engine."""
+    """``dexmode.v1.VlaService`` over one engine.
 
-    def __init__(self, engine: VlaEngine, max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES) -> None:
+    JPEG frames are decoded on a small thread pool (PIL releases the GIL), so many robots' frames decode
+    in parallel and the event loop that forms batches never stalls on them; raw frames decode inline.
+    """
+
+    def __init__(
+        self, engine: VlaEngine, max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES, decode_threads: int = 4
+    ) -> None:
         self.engine = engine
         self.max_request_bytes = max_request_bytes
+        self._decode_pool = ThreadPoolExecutor(decode_threads, thread_name_prefix="vla-decode")
+
+    def close(self) -> None:
+        self._decode_pool.shutdown(wait=False, cancel_futures=True)
+
+    async def _observation(self, msg: vla_pb2.Observation) -> Observation:
+        if any(img.encoding == tensor_pb2.Image.JPEG for img in msg.images.values()):
+            return await asyncio.get_running_loop().run_in_executor(self._decode_pool, Observation.from_proto, msg)
+        return Observation.from_proto(msg)
 
     async def Infer(self, request: vla_pb2.InferRequest, context: grpc.aio.ServicerContext) -> vla_pb2.InferResponse:
         t0 = time.monotonic()
@@ -34,7 +51,7 @@ class VlaServicer(vla_pb2_grpc.VlaServiceServicer):
             raise ValidationError("request", f"message of {size} bytes exceeds the limit of {self.max_request_bytes}")
         if not request.HasField("observation"):
             raise ValidationError("observation", "missing")
-        obs = Observation.from_proto(request.observation)
+        obs = await self._observation(request.observation)
         remaining = context.time_remaining()
         deadline = None if remaining is None else t0 + remaining
         result = await self.engine.submit(
