@@ -98,8 +98,9 @@ def vla_server(port: int, checkpoint: Path, log_dir: Path) -> Proc:
     return Proc("vla", cmd, log_dir)
 
 
-def copilot_server(port: int, log_dir: Path) -> Proc:
-    return Proc("copilot", [*DEXMODE, "serve", "copilot", "--port", str(port)], log_dir)
+def copilot_server(port: int, log_dir: Path, checkpoints: Path | None = None) -> Proc:
+    cmd = [*DEXMODE, "serve", "copilot", "--port", str(port)]
+    return Proc("copilot", cmd + (["--checkpoints", str(checkpoints)] if checkpoints else []), log_dir)
 
 
 def reference_driver(address: str, record: Path, log_dir: Path, robot: str = "null") -> Proc:

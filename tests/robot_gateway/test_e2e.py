@@ -39,6 +39,38 @@ def make_trigger_checkpoint(out: Path) -> Path:
     return save_checkpoint(model, out, extra={"purpose": "robot gateway trigger-path test"})
 
 
+def make_copilot_checkpoints(root: Path) -> Path:
+    """``hold`` and ``rotate`` students whose output is a constant Δθ = +0.5 (fingers close 0.025 rad a step).
+
+    Written through the copilot's own checkpoint format (the shipped skills may still be training).
+    """
+    import json
+
+    import torch
+    from safetensors.torch import save_file
+
+    from services.copilot_server.checkpoint import ObsSpec, SkillConfig
+    from services.copilot_server.policy import StudentPolicy
+
+    torch.manual_seed(0)
+    for skill in ("hold", "rotate"):
+        spec = ObsSpec()
+        policy = StudentPolicy(spec.obs_dim, 8, emb.HAND_DOF, (32, 32), (32, 16))
+        with torch.no_grad():
+            policy.head[-1].weight.zero_()
+            policy.head[-1].bias.fill_(0.5)
+        cfg = SkillConfig(
+            skill=skill, axes=("z+", "z-"), control_hz=20.0, action_scale=0.05, obs=spec,
+            joint_lower=(-0.4,) * emb.HAND_DOF, joint_upper=(1.5,) * emb.HAND_DOF,
+            head_hidden=(32, 32), adapt_hidden=(32, 16), checkpoint_id=f"{skill}-gateway-test",
+        )  # fmt: skip
+        d = root / skill
+        d.mkdir(parents=True, exist_ok=True)
+        save_file({k: v.contiguous() for k, v in policy.state_dict().items()}, str(d / "student.safetensors"))
+        (d / "config.json").write_text(json.dumps(cfg.to_json()))
+    return root
+
+
 class System:
     def __init__(self, tmp: Path) -> None:
         self.tmp = tmp
@@ -47,7 +79,7 @@ class System:
         self.record = tmp / "received.f32"
         self.driver_addr = f"unix:{tmp}/robot.sock"
         self.vla = procs.vla_server(self.vla_port, self.ckpt, tmp)
-        self.copilot = procs.copilot_server(self.cop_port, tmp)
+        self.copilot = procs.copilot_server(self.cop_port, tmp, make_copilot_checkpoints(tmp / "copilot"))
         self.driver = procs.reference_driver(self.driver_addr, self.record, tmp, robot="mujoco")
         self.gw = procs.gateway(self.port, self.grpc_port, self.driver_addr, f"127.0.0.1:{self.vla_port}",
                                 f"127.0.0.1:{self.cop_port}", REDIS_URL, tmp)  # fmt: skip
@@ -166,6 +198,7 @@ def test_trigger_engages_copilot_for_the_configured_hand(system: System) -> None
     got = system.received()[before:]
     rh = np.stack([got[f.step][emb.RIGHT_HAND] for f in after])
     assert np.array_equal(rh, np.stack([f.action[emb.RIGHT_HAND] for f in after]))  # copilot targets reached the robot
+    assert (rh[-1] >= rh[0] - 1e-6).all() and (rh[-1] > rh[0] + 0.1).any()  # Δθ = +0.5: the copilot closes the hand
 
 
 def test_kill9_copilot_while_engaged_holds_the_hand_and_resumes(system: System) -> None:
