@@ -78,16 +78,22 @@ def raw_steps_per_s(num_envs: int = 64, steps: int = 40, obj: str = "tennis") ->
     return rate
 
 
-def run(quick: bool = False) -> dict[str, object]:
-    """All figures of ``dexmode sim bench``."""
-    steps = 10 if quick else 40
-    one = inhand_steps_per_s(1, steps=steps)
-    raw = raw_steps_per_s(steps=steps)
+def _best(fn, repeats: int):  # type: ignore[no-untyped-def]
+    """Best of ``repeats`` runs: on a shared box the fastest run is the least disturbed one."""
+    return max(fn() for _ in range(repeats))
+
+
+def run(quick: bool = False, repeats: int = 3) -> dict[str, object]:
+    """All figures of ``dexmode sim bench`` (rates: best of ``repeats``)."""
+    steps, k = (10, 1) if quick else (40, repeats)
+    one = _best(lambda: inhand_steps_per_s(1, steps=steps), k)
+    raw = _best(lambda: raw_steps_per_s(steps=steps), k)
     return {
-        "physics_rtf": physics_rtf(0.5 if quick else 2.0),
-        "render_ms_224": render_ms(frames=3 if quick else 20),
-        "inhand_env_steps_per_s": {"1": one, "2": inhand_steps_per_s(2, steps=steps)},
+        "physics_rtf": _best(lambda: physics_rtf(0.5 if quick else 2.0), k),
+        "render_ms_224": -_best(lambda: -render_ms(frames=3 if quick else 20), k),
+        "inhand_env_steps_per_s": {"1": one, "2": _best(lambda: inhand_steps_per_s(2, steps=steps), k)},
         "inhand_raw_steps_per_s": raw,
         "inhand_env_vs_raw": one / raw,
         "inhand_substeps": 10,
+        "inhand_num_envs": 64,
     }
