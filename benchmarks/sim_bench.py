@@ -1,6 +1,6 @@
 """Sim benchmark figures (issue 3); same as ``dexmode sim bench --json``.
 
-    .venv/bin/python benchmarks/sim_bench.py [--quick]
+.venv/bin/python benchmarks/sim_bench.py [--quick]
 """
 
 from __future__ import annotations
