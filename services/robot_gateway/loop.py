@@ -14,19 +14,18 @@ import threading
 import time
 import traceback
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from services.common import embodiment as emb
-from services.common.types import HandObservation, Observation
+from services.common.types import Observation
 from services.robot_gateway import arbiter
 from services.robot_gateway.backends.base import RobotBackend, RobotState
 from services.robot_gateway.chunks import ChunkBuffer
 from services.robot_gateway.config import EpisodeSpec, GatewayConfig, task_spec
-from services.robot_gateway.copilot_link import CopilotLink, StreamFn
+from services.robot_gateway.copilot_hands import CopilotHands, OpenCopilot
 from services.robot_gateway.pacing import Pacer
 from services.robot_gateway.safety import SafetyLayer
 from services.robot_gateway.scheduler import ChunkScheduler, InferFn
@@ -36,8 +35,6 @@ from services.robot_gateway.teleop import Feedback, FeedbackHub, TeleopInbox
 
 log = logging.getLogger(__name__)
 _NAN64 = np.full(emb.ACTION_DIM, np.nan, dtype=np.float32)
-OpenCopilot = Callable[[str, str, str], StreamFn]
-"""(side, skill, axis) -> a function that opens a Control stream."""
 
 
 @dataclass
@@ -77,7 +74,7 @@ class ControlLoop:
         self.reason = ""
         self.success: bool | None = None
         self.task_metrics: dict[str, float] = {}
-        self._links: dict[str, CopilotLink] = {}
+        self.hands = CopilotHands(deps.open_copilot, deps.copilot_hz, cfg.copilot_stale_s, self.emit)
         self._trig_on = False
         self._had_vla = False
         self._pedals: Any = None
@@ -89,9 +86,6 @@ class ControlLoop:
         self._stop = threading.Event()
         self._posted: deque[tuple[str, dict[str, Any]]] = deque()
         self._image_every = max(1, round(clock.control_hz / cfg.image_hz)) if cfg.image_hz > 0 else 0
-        self._copilot_period = 1.0 / deps.copilot_hz
-        self._copilot_next: dict[str, float] = {}
-        """Per engaged hand, the robot time of its next copilot observation (the copilot's own rate)."""
         self._thread = threading.Thread(target=self._run, name=f"loop-{episode_id}", daemon=True)
 
     # --- lifecycle ------------------------------------------------------------------------------
@@ -166,8 +160,7 @@ class ControlLoop:
         while self._posted:
             kind, fields = self._posted.popleft()
             self.emit(kind, **fields)
-        for side in list(self._links):
-            self._release(side)
+        self.hands.release_all()
         if self.scheduler is not None:
             self.scheduler.stop(timeout=0.5)
         try:
@@ -218,7 +211,7 @@ class ControlLoop:
         if images and self._image_every and step % self._image_every == 0:
             self._frames = {c: images[c] for c in self.cfg.log_cameras if c in images}
         self._log_tick(state, sent, vla, composed, trigger, flag)
-        self.stats.tick(composed.hand_sources, bool(self._links), time.perf_counter() - t0, time.thread_time() - c0)
+        self.stats.tick(composed.hand_sources, self.hands.engaged, time.perf_counter() - t0, time.thread_time() - c0)
         self.step += 1
 
     def _maybe_request(self, state: RobotState, step: int) -> dict[str, np.ndarray]:
@@ -254,56 +247,14 @@ class ControlLoop:
         # the trigger as the arbiter used it: c clipped to [0, 1], or the latched decision without a chunk
         trigger = min(max(raw, 0.0), 1.0) if raw is not None else float(self._trig_on)
         teleop, pedals = (None, None) if mode == "autonomous" else self.d.teleop.fresh(self.cfg.teleop_timeout_s)
-        pressed = pedals.pressed() if pedals else {}
         if pedals is not None and pedals != self._pedals:
             self._pedals = pedals
             self.emit("pedal", left=pedals.left, right=pedals.right, skill=pedals.skill, axis=pedals.axis)
+        pressed = pedals.pressed() if pedals else {}
         engaged = arbiter.engaged_hands(mode, self._trig_on, self.spec.copilot_hand, pressed)
-        self._sync_links(engaged, pedals, trigger)
-        targets = {}
-        for side in engaged:
-            link = self._links.get(side)
-            due = self._copilot_next.get(side, -1.0)
-            if link is not None and (state.time + 1e-9 >= due or link.commands == 0):
-                link.push(self._hand_obs(side, state, step))
-                base = due if due >= 0 else state.time  # keep the copilot's grid; re-anchor when far behind
-                self._copilot_next[side] = max(base, state.time - self._copilot_period) + self._copilot_period
-            for kind, fields in _drain(link):
-                self.emit(kind, **fields)
-            targets[side] = link.target() if link is not None else None
+        targets = self.hands.update(engaged, pedals, self.spec.skill or "hold", self.spec.axis or "z+", trigger,
+                                    state, self._last_sent, step)  # fmt: skip
         return arbiter.compose(mode, self._last_sent, vla, teleop, targets), trigger
-
-    def _sync_links(self, engaged: set[str], pedals: Any, trigger: float) -> None:
-        for side in list(self._links):
-            if side not in engaged:
-                self._release(side)
-        for side in engaged - set(self._links):
-            by_pedal = pedals is not None and pedals.pressed().get(side, False)
-            skill: str = pedals.skill if by_pedal else (self.spec.skill or "hold")
-            axis: str = pedals.axis if by_pedal else (self.spec.axis or "z+")
-            if self.d.open_copilot is None:
-                continue
-            link = CopilotLink(side, self.d.open_copilot(side, skill, axis), skill, axis, self.cfg.copilot_stale_s)
-            link.start()
-            self._links[side] = link
-            self.emit("copilot_engage", side=side, skill=skill, axis=axis, by="pedal" if by_pedal else "trigger",
-                      trigger=trigger)  # fmt: skip
-
-    def _release(self, side: str) -> None:
-        link = self._links.pop(side)
-        self._copilot_next.pop(side, None)
-        link.close(timeout=0.0)  # the thread ends on its own; never wait on the network here
-        for kind, fields in _drain(link):
-            self.emit(kind, **fields)
-        self.emit("copilot_release", side=side, commands=link.commands)
-
-    def _hand_obs(self, side: str, state: RobotState, step: int) -> HandObservation:
-        sl = emb.hand_slice(side)  # type: ignore[arg-type]
-        link = self._links[side]
-        return HandObservation(
-            side, state.qpos[sl], self._last_sent[sl], state.tactile[emb.tactile_slice(side)],  # type: ignore[arg-type]
-            link.skill, link.axis, step, state.time,
-        )  # fmt: skip
 
     def _log_images(self, state: RobotState, step: int, have: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         size = self.cfg.log_image_size
@@ -334,12 +285,6 @@ class ControlLoop:
     def snapshot(self) -> dict[str, Any]:
         """Status for ``GET /v1/episodes/{id}``."""
         return {"id": self.id, "status": self.status, "reason": self.reason, "step": self.step,
-                "success": self.success, "task": self.task_metrics, "spec": self.spec.to_dict(),
+                "success": self.success, "task": self.task_metrics, "copilot": self.hands.snapshot(),
+                "spec": self.spec.to_dict(),
                 "metrics": self.stats.summary(self.scheduler)}  # fmt: skip
-
-
-def _drain(link: CopilotLink | None) -> list[tuple[str, dict[str, Any]]]:
-    out: list[tuple[str, dict[str, Any]]] = []
-    while link is not None and link.events:
-        out.append(link.events.popleft())
-    return out
