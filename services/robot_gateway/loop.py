@@ -78,6 +78,8 @@ class ControlLoop:
         self._trig_on = False
         self._had_vla = False
         self._pedals: Any = None
+        self._capture: tuple[RobotState, int, dict[str, np.ndarray]] | None = None
+        """An observation being captured: (state, step, frames so far)."""
         self._misses = getattr(deps.backend, "deadline_misses", 0)
         self._frames: dict[str, np.ndarray] = {}
         """The newest logged camera frames, for the operator's feedback."""
@@ -215,21 +217,35 @@ class ControlLoop:
         self.step += 1
 
     def _maybe_request(self, state: RobotState, step: int) -> dict[str, np.ndarray]:
-        """Submit an observation when the scheduler wants one; return any frames rendered."""
+        """Capture and submit an observation when the scheduler wants one; return any frames rendered.
+
+        In real time the VLA cameras are rendered ``obs_cameras_per_tick`` per tick (a 224² frame
+        costs milliseconds), so one capture spans a few ticks; the observation carries the state of
+        the tick the capture started at, and its chunk is aligned to that tick.
+        """
         sch = self.scheduler
         if sch is None:
             return {}
         for kind, fields in sch.poll(step, self.buffer):
             self.emit(kind, **fields)
-        if not sch.wants_observation(step, self.buffer):
-            return {}
-        images = dict(self.d.backend.render(emb.VLA_CAMERAS, emb.IMAGE_HEIGHT, emb.IMAGE_WIDTH))
-        obs = Observation(images, self.spec.instruction, state.qpos, state.force, state.tactile, step, state.time)
-        sch.submit(obs, step)
+        if self._capture is None:
+            if not sch.wants_observation(step, self.buffer):
+                return {}
+            self._capture = (state, step, {})
+        first, first_step, images = self._capture
+        per_tick = len(emb.VLA_CAMERAS) if sch.lockstep else max(1, self.cfg.obs_cameras_per_tick)
+        todo = [c for c in emb.VLA_CAMERAS if c not in images][:per_tick]
+        new = dict(self.d.backend.render(todo, emb.IMAGE_HEIGHT, emb.IMAGE_WIDTH))
+        images.update(new)
+        if len(images) < len(emb.VLA_CAMERAS):
+            return new
+        self._capture = None
+        obs = Observation(images, self.spec.instruction, first.qpos, first.force, first.tactile, first_step, first.time)
+        sch.submit(obs, first_step)
         if sch.lockstep:  # lockstep: wait for the answer now, it is placed `latency` ticks ahead
             for kind, fields in sch.poll(step, self.buffer):
                 self.emit(kind, **fields)
-        return images
+        return new
 
     def _vla_action(self, step: int) -> np.ndarray | None:
         if self.scheduler is None:
