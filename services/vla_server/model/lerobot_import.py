@@ -17,12 +17,16 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
 from services.common.errors import DexmodeError
 from services.vla_server.model.config import ModelConfig
+
+if TYPE_CHECKING:
+    from services.vla_server.model.pi0 import ModeVLA
 
 PFX = "model.paligemma_with_expert."
 VISION = PFX + "paligemma.model.vision_tower.vision_model."
@@ -144,7 +148,7 @@ def check_state_dict(state_dict: Mapping[str, Tensor], cfg: ModelConfig) -> dict
     return key_map
 
 
-def import_lerobot_pi0(state_dict: Mapping[str, Tensor], cfg: ModelConfig) -> tuple[torch.nn.Module, ImportReport]:
+def import_lerobot_pi0(state_dict: Mapping[str, Tensor], cfg: ModelConfig) -> tuple[ModeVLA, ImportReport]:
     """A :class:`ModeVLA` for ``cfg`` with the published backbone loaded and MoDE freshly initialised."""
     from services.vla_server.model.pi0 import ModeVLA
 

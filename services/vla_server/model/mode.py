@@ -119,7 +119,7 @@ class SparseMoE(nn.Module):
         # position of each token in its expert's queue, in token order, per sample
         slot_in_expert = ((onehot.cumsum(dim=1) - 1) * onehot).sum(-1)
         kept = slot_in_expert < cap
-        experts = self._dispatch if x.is_cuda else self._loop
+        experts = self._loop if x.device.type == "cpu" else self._dispatch
         y = experts(x, expert, slot_in_expert, kept, cap) * (gate * kept).to(x.dtype)[..., None]
         stats = RouterStats(logits=logits, probs=probs, expert=expert, kept=kept, counts=onehot.sum(dim=1))
         return y, stats
@@ -141,27 +141,43 @@ class SparseMoE(nn.Module):
         return out.gather(1, index)
 
     def _loop(self, x: Tensor, expert: Tensor, slot_in_expert: Tensor, kept: Tensor, cap: int) -> Tensor:
-        """Exact top-1 compute (CPU, where a host sync is free): each expert runs on its kept tokens only."""
-        flat, sel = x.reshape(-1, x.shape[-1]), (expert + kept.logical_not() * self.cfg.num_experts).reshape(-1)
-        y = torch.zeros_like(flat)
-        for e in range(self.cfg.num_experts):
-            idx = (sel == e).nonzero().squeeze(1)
-            if idx.numel():
-                y = y.index_copy(0, idx, self._expert_mlp(flat[idx], e))
+        """Exact top-1 compute (CPU, where a host sync is free): tokens sorted by expert, one MLP per group."""
+        e = self.cfg.num_experts
+        flat = x.reshape(-1, x.shape[-1])
+        sel = torch.where(kept, expert, e).reshape(-1)  # dropped tokens form group e (output 0)
+        order = torch.argsort(sel, stable=True)
+        sizes = torch.bincount(sel, minlength=e + 1).tolist()
+        groups = flat[order].split(sizes)
+        outs = [self._expert_mlp(g, i) if i < e and len(g) else torch.zeros_like(g) for i, g in enumerate(groups)]
+        y = torch.empty_like(flat).index_copy_(0, order, torch.cat(outs))
         return y.view_as(x)
 
 
 @dataclass
 class MoDEContext:
-    """Everything MoDE computes once per inference (prefix K/V, sensor tokens and their Q/K/V)."""
+    """What MoDE computes once per inference.
 
-    k_prefix: Tensor
-    v_prefix: Tensor
-    prefix_mask: Tensor
+    The sensor queries and the prefix/sensor keys do not change across denoising steps, so their part of
+    the attention is reduced once to softmax statistics (running max ``m``, sum ``l``, unnormalised output
+    ``o``, float32); each step only attends to the H new suffix keys and merges (exact, as in split-K
+    "flash decoding").
+    """
+
     tokens: Tensor
     q: Tensor
-    k: Tensor
-    v: Tensor
+    m: Tensor
+    l: Tensor  # noqa: E741
+    o: Tensor
+
+
+def softmax_parts(q: Tensor, k: Tensor, v: Tensor, bias: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """``(max, sum, unnormalised output)`` of softmax attention of ``q`` over ``k, v`` (float32)."""
+    s = torch.matmul(q.float(), k.float().transpose(-1, -2)) * q.shape[-1] ** -0.5
+    if bias is not None:
+        s = s + bias
+    m = s.amax(dim=-1, keepdim=True)
+    p = torch.exp(s - m)
+    return m, p.sum(dim=-1, keepdim=True), torch.matmul(p, v.float())
 
 
 class MoDE(nn.Module):
@@ -225,15 +241,13 @@ class MoDE(nn.Module):
             toks.append(self.tactile_proj(tactile.to(dtype))[:, None] + self.step_pe.to(dtype))  # Z̃_g: b H d
         tokens = torch.cat(toks, dim=1)
         hp, ht = self.attn_norm(z_prefix), self.attn_norm(tokens)
-        return MoDEContext(
-            k_prefix=self._heads(self.k_proj(hp)),
-            v_prefix=self._heads(self.v_proj(hp)),
-            prefix_mask=prefix_mask,
-            tokens=tokens,
-            q=self._heads(self.q_proj(ht)),
-            k=self._heads(self.k_proj(ht)),
-            v=self._heads(self.v_proj(ht)),
-        )
+        q = self._heads(self.q_proj(ht))
+        k = torch.cat([self._heads(self.k_proj(hp)), self._heads(self.k_proj(ht))], dim=2)
+        v = torch.cat([self._heads(self.v_proj(hp)), self._heads(self.v_proj(ht))], dim=2)
+        key_mask = torch.cat([prefix_mask, prefix_mask.new_ones(tokens.shape[:2])], dim=1)
+        bias = mask_bias(key_mask[:, None, None, :], torch.float32)  # every sensor token sees every valid key
+        m, l, o = softmax_parts(q, k, v, bias)  # noqa: E741
+        return MoDEContext(tokens=tokens, q=q, m=m, l=l, o=o)
 
     def forward(
         self, ctx: MoDEContext, z_suffix: Float[Tensor, "b h ws"]
@@ -241,13 +255,11 @@ class MoDE(nn.Module):
         """Per denoising step: the MoDE velocity correction (zero at init) and the router stats."""
         b, h, _ = z_suffix.shape
         hs = self.attn_norm(self.suffix_proj(z_suffix.to(ctx.tokens.dtype)))
-        k = torch.cat([ctx.k_prefix, self._heads(self.k_proj(hs)), ctx.k], dim=2)
-        v = torch.cat([ctx.v_prefix, self._heads(self.v_proj(hs)), ctx.v], dim=2)
-        n_sensor = ctx.tokens.shape[1]
-        key_mask = torch.cat([ctx.prefix_mask, ctx.prefix_mask.new_ones(b, h + n_sensor)], dim=1)
-        bias = mask_bias(key_mask[:, None, None, :], ctx.q.dtype)  # every sensor token sees every valid key
-        a = F.scaled_dot_product_attention(ctx.q, k, v, attn_mask=bias).transpose(1, 2).flatten(2)
-        x = ctx.tokens + self.o_proj(a)
+        m2, l2, o2 = softmax_parts(ctx.q, self._heads(self.k_proj(hs)), self._heads(self.v_proj(hs)))
+        m = torch.maximum(ctx.m, m2)
+        a1, a2 = torch.exp(ctx.m - m), torch.exp(m2 - m)
+        a = ((ctx.o * a1 + o2 * a2) / (ctx.l * a1 + l2 * a2)).to(ctx.tokens.dtype)  # softmax over all keys
+        x = ctx.tokens + self.o_proj(a.transpose(1, 2).flatten(2))
         z, stats = self.moe(self.moe_norm(x))
         parts, i = [], 0
         for head, width in ((self.arm_head, len(ARM_SIDE_DIMS)), (self.hand_head, len(HAND_SIDE_DIMS))):

@@ -142,3 +142,29 @@ def test_dispatch_and_loop_paths_agree():
         b = moe._loop(x, st.expert, slot, st.kept, cap)
         torch.testing.assert_close(a, b)
         assert (a[~st.kept] == 0).all()
+
+
+def test_split_attention_equals_full_attention(tiny_model, make_inputs):
+    """The once-per-inference softmax statistics merged with the per-step suffix part = plain attention."""
+    mode, cfg = tiny_model.mode, tiny_model.config
+    inputs = make_inputs(cfg)
+    p_emb, p_pad, p_ar = tiny_model.embed_prefix(inputs)
+    from services.vla_server.model.gemma import make_attn_mask
+
+    out = tiny_model.backbone(p_emb, None, make_attn_mask(p_pad, p_ar), torch.cumsum(p_pad.long(), 1) - 1)
+    ctx = mode.prepare(out.prefix, p_pad, inputs.force, inputs.tactile)
+    z = torch.randn(2, cfg.action_horizon, cfg.expert.width)
+    got, _ = mode(ctx, z)
+    # reference: one SDPA over [Z_prefix || Z_suffix || Z_f || Z_g] keys, sensor-token queries
+    hp, hs, ht = mode.attn_norm(out.prefix), mode.attn_norm(mode.suffix_proj(z)), mode.attn_norm(ctx.tokens)
+    keys = torch.cat([hp, hs, ht], dim=1)
+    mask = torch.cat([p_pad, torch.ones(2, hs.shape[1] + ht.shape[1], dtype=torch.bool)], dim=1)
+    a = F.scaled_dot_product_attention(
+        mode._heads(mode.q_proj(ht)), mode._heads(mode.k_proj(keys)), mode._heads(mode.v_proj(keys)),
+        attn_mask=mask[:, None, None, :],
+    ).transpose(1, 2).flatten(2)  # fmt: skip
+    x = ctx.tokens + mode.o_proj(a)
+    z_moe, _ = mode.moe(mode.moe_norm(x))
+    h = cfg.action_horizon
+    ref = torch.cat([mode.arm_head(z_moe[:, :h]), mode.hand_head(z_moe[:, h:])], dim=-1)[..., mode.perm]
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
