@@ -30,16 +30,17 @@ from services.vla_server.model import ModelInputs, ModeVLA, get_preset  # noqa: 
 def make_inputs(cfg, batch: int, device: str, seed: int = 0) -> tuple[ModelInputs, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     s, nv, lt = cfg.vision.image_size, cfg.num_views, cfg.max_token_len
+    cpu = {"generator": g, "device": "cpu"}
     inputs = ModelInputs(
-        images=torch.rand(batch, nv, 3, s, s, generator=g) * 2 - 1,
-        image_masks=torch.ones(batch, nv, dtype=torch.bool),
-        tokens=torch.randint(0, min(cfg.vocab_size, 259), (batch, lt), generator=g),
-        token_mask=torch.ones(batch, lt, dtype=torch.bool),
-        state=torch.randn(batch, cfg.state_dim, generator=g),
-        force=torch.randn(batch, cfg.force_dim, generator=g),
-        tactile=torch.randn(batch, cfg.tactile_dim, generator=g),
+        images=torch.rand(batch, nv, 3, s, s, **cpu) * 2 - 1,
+        image_masks=torch.ones(batch, nv, dtype=torch.bool, device="cpu"),
+        tokens=torch.randint(0, min(cfg.vocab_size, 259), (batch, lt), **cpu),
+        token_mask=torch.ones(batch, lt, dtype=torch.bool, device="cpu"),
+        state=torch.randn(batch, cfg.state_dim, **cpu),
+        force=torch.randn(batch, cfg.force_dim, **cpu),
+        tactile=torch.randn(batch, cfg.tactile_dim, **cpu),
     ).to(device)
-    noise = torch.randn(batch, cfg.action_horizon, cfg.action_dim, generator=g).to(device)
+    noise = torch.randn(batch, cfg.action_horizon, cfg.action_dim, **cpu).to(device)
     return inputs, noise
 
 
@@ -92,6 +93,23 @@ def cuda_graph_sampler(model: ModeVLA, inputs: ModelInputs, noise: torch.Tensor,
     return graph.replay
 
 
+def chunk_flops(cfg, steps: int) -> dict[str, float]:
+    """Analytical FLOPs per chunk (batch 1) on the meta device, MoDE vs backbone; the GPU routing path."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    res = {}
+    for name, c in (("mode", cfg), ("backbone", dataclasses.replace(cfg, no_force=True, no_tactile=True))):
+        with torch.device("meta"):
+            model = ModeVLA(c).eval()
+            inputs, noise = make_inputs(c, 1, "meta")
+            counter = FlopCounterMode(display=False)
+            with counter:
+                model.sample_actions(inputs, noise=noise, num_steps=steps)
+        res[f"gflop_{name}"] = counter.get_total_flops() / 1e9
+    res["flop_overhead_pct"] = 100.0 * (res["gflop_mode"] / res["gflop_backbone"] - 1.0)
+    return res
+
+
 def peak_mem_mb(cuda: bool) -> float:
     if cuda:
         return torch.cuda.max_memory_allocated() / 2**20
@@ -118,6 +136,7 @@ def run(args: argparse.Namespace) -> dict:
     model = build(cfg, args.device, torch.float32 if not cuda or args.fp32 else torch.bfloat16)
     backbone = build(dataclasses.replace(cfg, no_force=True, no_tactile=True), args.device, model.dtype)
     out["dtype"] = str(model.dtype).replace("torch.", "")
+    out |= chunk_flops(cfg, steps)
 
     def sample(m: ModeVLA, cache: bool = True) -> Callable[[], object]:
         return lambda: m.sample_actions(inputs, noise=noise, num_steps=steps, use_cache=cache)
@@ -188,8 +207,9 @@ def main() -> None:
     p.add_argument("--no-variants", dest="variants", action="store_false", help="CUDA: skip graph/compile")
     p.add_argument("--clock", default="wall", choices=["wall", "process"], help="CPU: wall or process CPU time")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--flops-only", action="store_true", help="only the analytical FLOPs (any preset, no weights)")
     args = p.parse_args()
-    res = run(args)
+    res = {"preset": args.preset, **chunk_flops(get_preset(args.preset), args.steps)} if args.flops_only else run(args)
     if args.json:
         print(json.dumps(res))
         return
