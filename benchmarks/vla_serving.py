@@ -8,8 +8,10 @@ servicer uses, minus protobuf and the network); "gRPC" is ``VlaClient.infer`` on
 caller, so it includes client-side encoding (JPEG too) and server-side decoding. Calls alternate so
 machine noise hits both alike.
 
-Two overhead figures: the p50 difference (the budget's definition, noisy where the model's own time
-jitters) and the p50 of ``round trip - server handler time`` per call (transport alone).
+Three overhead figures: the p50 difference (the budget's definition; on a busy machine it also counts
+the waits for a core at each extra thread hop), the p50 of ``round trip - server handler time`` per
+call (transport alone), and the extra CPU time per gRPC call (client + server; what the overhead would
+be on an idle machine).
 
 Throughput: N closed-loop clients (1, 4, 8, 16) for a fixed time against one server with batching on
 (max_batch 16, 2 ms window) and off (max_batch 1).
@@ -73,11 +75,15 @@ def latency(args: argparse.Namespace) -> dict[str, Any]:
                     client.infer(obs, seed=k, num_steps=args.num_steps)
                     srv.call(timed_in_process(k))
                 local, remote, server_ms = [], [], []
+                cpu_local = cpu_remote = 0.0
                 for k in range(args.iters):
+                    c0 = time.process_time()
                     local.append(srv.call(timed_in_process(k)))
+                    c1 = time.process_time()
                     t0 = time.perf_counter()
                     chunk = client.infer(obs, seed=k, num_steps=args.num_steps)
                     remote.append(1e3 * (time.perf_counter() - t0))
+                    cpu_local, cpu_remote = cpu_local + c1 - c0, cpu_remote + time.process_time() - c1
                     server_ms.append(chunk.server_ms)
             out[encoding] = {
                 "in_process_p50_ms": _pct(local, 50),
@@ -87,6 +93,8 @@ def latency(args: argparse.Namespace) -> dict[str, Any]:
                 "server_p50_ms": _pct(server_ms, 50),
                 "wire_p50_ms": _pct([r - s for r, s in zip(remote, server_ms, strict=True)], 50),
                 "overhead_p50_ms": _pct(remote, 50) - _pct(local, 50),
+                # CPU time of the whole process (client, server, model) per call: immune to waiting for a core.
+                "cpu_overhead_ms": 1e3 * (cpu_remote - cpu_local) / args.iters,
             }
     finally:
         srv.stop()
@@ -171,15 +179,18 @@ def main() -> None:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"\n== latency, 1 client, 3x224² images, {args.num_steps} steps, preset {args.preset} on {args.device} ==")
     print(f"(load average {load:.1f} on {os.cpu_count()} cores; torch threads {args.threads})")
-    print(
-        f"{'wire':6} {'in-proc p50':>12} {'p99':>8} {'gRPC p50':>10} {'p99':>8} {'overhead p50':>13} {'rtt-server':>11}"
-    )
+    head = f"{'wire':6} {'in-proc p50':>12} {'p99':>8} {'gRPC p50':>10} {'p99':>8} {'overhead p50':>13}"
+    print(f"{head} {'rtt-server':>11} {'cpu overhead':>13}")
     for enc, r in lat.items():
         print(
             f"{enc:6} {r['in_process_p50_ms']:12.2f} {r['in_process_p99_ms']:8.2f} {r['grpc_p50_ms']:10.2f} "
-            f"{r['grpc_p99_ms']:8.2f} {r['overhead_p50_ms']:13.2f} {r['wire_p50_ms']:11.2f}"
+            f"{r['grpc_p99_ms']:8.2f} {r['overhead_p50_ms']:13.2f} {r['wire_p50_ms']:11.2f} "
+            f"{r['cpu_overhead_ms']:13.2f}"
         )
-    print("(overhead = gRPC p50 - in-process p50; rtt-server = p50 of round trip minus the server's own handler time)")
+    print("(overhead = gRPC p50 - in-process p50; rtt-server = p50 of round trip minus the server's handler time;")
+    print(
+        " cpu overhead = extra CPU ms per gRPC call, client + server, which waiting for a busy core does not inflate)"
+    )
 
     if args.skip_throughput:
         return
