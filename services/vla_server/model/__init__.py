@@ -48,4 +48,19 @@ def __getattr__(name: str) -> Any:
     return value
 
 
-__all__ = sorted(_EXPORTS)
+__all__ = [
+    "ByteTokenizer",
+    "GemmaConfig",
+    "ModeVLA",
+    "ModelConfig",
+    "ModelInputs",
+    "MoDEConfig",
+    "SentencePieceTokenizer",
+    "VisionConfig",
+    "build_model",
+    "get_preset",
+    "load_checkpoint",
+    "load_model",
+    "make_tokenizer",
+    "save_checkpoint",
+]
