@@ -31,6 +31,7 @@ class PolicyOptions(BaseModel):
     axis: str | None = Field(default=None, pattern=r"^[xyz][+-]$")
     chunk_threshold: int = Field(default=25, ge=1, le=10_000)
     temporal_ensemble: bool = False
+    trigger_release_ticks: int = Field(default=10, ge=1, le=10_000)
     num_steps: int = Field(default=0, ge=0, le=100)
 
 

@@ -42,6 +42,31 @@ class Composed:
     arm_source: str
 
 
+class TriggerLatch:
+    """The copilot trigger with a release debounce: ``c > 0.5`` engages at once (the paper's rule); the
+    hand goes back to the VLA only after ``release_ticks`` ticks in a row with ``c <= 0.5``, so a sampled
+    ``c`` hovering near 0.5 does not hand the fingers back and forth every tick. Without a VLA action
+    this tick the decision is kept. ``release_ticks = 1`` is the bare threshold."""
+
+    def __init__(self, release_ticks: int = 1) -> None:
+        if release_ticks < 1:
+            raise ValueError(f"release_ticks must be >= 1, got {release_ticks}")
+        self.release_ticks = release_ticks
+        self.on = False
+        self._low = 0
+
+    def update(self, trigger: float | None) -> bool:
+        if trigger is None:
+            return self.on
+        if trigger > TRIGGER_THRESHOLD:
+            self.on, self._low = True, 0
+        elif self.on:
+            self._low += 1
+            if self._low >= self.release_ticks:
+                self.on, self._low = False, 0
+        return self.on
+
+
 def trigger_on(trigger: float | None, was_on: bool) -> bool:
     """``c > 0.5``; without a VLA action this tick the previous decision is kept (latched)."""
     return was_on if trigger is None else bool(trigger > TRIGGER_THRESHOLD)

@@ -65,6 +65,8 @@ class EpisodeSpec:
         copilot_hand / skill / axis: override the task's copilot configuration.
         chunk_threshold: request the next chunk when fewer actions remain.
         temporal_ensemble: average overlapping chunks.
+        trigger_release_ticks: ticks in a row with ``c <= 0.5`` before an engaged copilot hand goes back
+            to the VLA (engaging stays immediate at ``c > 0.5``).
         num_steps: Euler steps for the VLA sampler (0 = server default).
     """
 
@@ -78,6 +80,7 @@ class EpisodeSpec:
     axis: str | None = None
     chunk_threshold: int = 25
     temporal_ensemble: bool = False
+    trigger_release_ticks: int = 10
     num_steps: int = 0
 
     def __post_init__(self) -> None:
@@ -90,6 +93,8 @@ class EpisodeSpec:
             raise ValidationError("seed", "must be >= 0")
         if not 1 <= self.chunk_threshold <= 10_000:
             raise ValidationError("chunk_threshold", "must be in [1, 10000]")
+        if not 1 <= self.trigger_release_ticks <= 10_000:
+            raise ValidationError("trigger_release_ticks", "must be in [1, 10000]")
         object.__setattr__(self, "copilot_hand", self.copilot_hand or spec.copilot_hand)
         object.__setattr__(self, "skill", self.skill or spec.skill)
         object.__setattr__(self, "axis", self.axis or spec.axis)

@@ -75,6 +75,7 @@ class ControlLoop:
         self.success: bool | None = None
         self.task_metrics: dict[str, float] = {}
         self.hands = CopilotHands(deps.open_copilot, deps.copilot_hz, cfg.copilot_stale_s, self.emit)
+        self._trigger = arbiter.TriggerLatch(spec.trigger_release_ticks)
         self._trig_on = False
         self._had_vla = False
         self._pedals: Any = None
@@ -259,7 +260,7 @@ class ControlLoop:
     def _decide(self, state: RobotState, vla: np.ndarray | None, step: int) -> tuple[arbiter.Composed, float]:
         mode = self.spec.mode
         raw = float(vla[emb.TRIGGER]) if vla is not None else None
-        self._trig_on = arbiter.trigger_on(raw, self._trig_on)
+        self._trig_on = self._trigger.update(raw)
         # the trigger as the arbiter used it: c clipped to [0, 1], or the latched decision without a chunk
         trigger = min(max(raw, 0.0), 1.0) if raw is not None else float(self._trig_on)
         teleop, pedals = (None, None) if mode == "autonomous" else self.d.teleop.fresh(self.cfg.teleop_timeout_s)

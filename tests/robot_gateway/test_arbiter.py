@@ -58,3 +58,15 @@ def test_task_success_is_judged_from_named_metrics() -> None:
     assert pick.judge({}) is None and idle.judge({"max_object_lift_m": 1.0}) is None
     assert rot.judge({"rotation_rad": -6.5, "dropped": 0.0}) is True
     assert rot.judge({"rotation_rad": 6.5, "dropped": 1.0}) is False and rot.judge({"rotation_rad": 3.0}) is False
+
+
+def test_trigger_latch_engages_at_once_and_releases_after_n_low_ticks():
+    latch = arbiter.TriggerLatch(release_ticks=3)
+    seq = [0.2, 0.6, 0.4, 0.45, 0.7, 0.1, None, 0.2, 0.3, 0.9]
+    got = [latch.update(c) for c in seq]
+    #        low    on    low1  low2  on    low1  keep  low2  low3->off  on
+    assert got == [False, True, True, True, True, True, True, True, False, True]
+    bare = arbiter.TriggerLatch(1)
+    assert [bare.update(c) for c in (0.6, 0.5, None, 0.51)] == [True, False, False, True]
+    with pytest.raises(ValueError):
+        arbiter.TriggerLatch(0)
