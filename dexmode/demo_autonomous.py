@@ -101,7 +101,10 @@ def run_autonomous_demo(out: Path, seconds: float = 10.0, seed: int = 1000) -> i
             if dead := launcher.dead():
                 print(f"[demo] service(s) died: {dead}")
                 return 1
-        print(f"[demo] episode {eid} {snap.get('status')} ({snap.get('reason')}) after {snap.get('step')} steps")
+        print(
+            f"[demo] episode {eid} {snap.get('status')} ({snap.get('reason')}) after {snap.get('step')} steps; "
+            f"task success {snap.get('success')}, measured {snap.get('task')}"
+        )
         url = launcher.redis_url
         assert url is not None
         with EpisodeReader(url) as reader:
