@@ -50,6 +50,20 @@ def _state_dict(module: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().contiguous().clone() for k, v in module.state_dict().items()}
 
 
+def _sim_commit() -> str:
+    """The last commit touching ``sim/`` (the env a policy saw), ``+dirty`` when the tree differs from it."""
+    import subprocess
+
+    try:
+        head = subprocess.run(
+            ["git", "log", "-1", "--format=%h", "--", "sim"], cwd=REPO, capture_output=True, text=True
+        )
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "sim"], cwd=REPO, capture_output=True, text=True)
+    except OSError:
+        return "unknown"
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
 class Exporter:
     """Writes the shipped files of a skill: weights, config.json (with the training record)."""
 
@@ -105,6 +119,7 @@ class Exporter:
                 "teacher_cfg": self.opts.teacher.to_json(),
                 "student_cfg": self.opts.student.to_json(),
                 "torch_threads": torch.get_num_threads(),
+                f"{name}_sim_commit": _sim_commit(),
             }
         )
         student = self.dir / "student.safetensors"
