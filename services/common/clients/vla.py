@@ -127,25 +127,30 @@ def make_request(
 
 
 class _Base:
+    """What the blocking and the asyncio client share; each supplies its channel factory."""
+
+    _make_channel: Any  # grpc.insecure_channel | grpc.aio.insecure_channel
+
     def __init__(
         self,
         target: str,
         *,
-        timeout: float,
-        token: str | None,
-        retry: RetryPolicy,
-        image_encoding: str,
-        robot_id: str,
-        max_message_bytes: int,
+        timeout: float = 2.0,
+        token: str | None = None,
+        retry: RetryPolicy | None = None,
+        image_encoding: str = "raw",
+        robot_id: str = "",
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
     ) -> None:
         self.target = normalize_target(target)
         self.timeout = timeout
-        self.retry = retry
+        self.retry = retry or RetryPolicy()
         self.image_encoding = image_encoding
         self.robot_id = robot_id
-        self._options = channel_options(max_message_bytes)
         token = os.environ.get(TOKEN_ENV) if token is None else token
         self._metadata: Sequence[tuple[str, str]] = (("authorization", f"Bearer {token}"),) if token else ()
+        self._channel = type(self)._make_channel(self.target, options=channel_options(max_message_bytes))
+        self._stub = vla_pb2_grpc.VlaServiceStub(self._channel)
 
     def _request(self, obs: Observation, seed: int | None, num_steps: int) -> vla_pb2.InferRequest:
         return make_request(
@@ -170,28 +175,7 @@ class VlaClient(_Base):
         image_encoding: ``raw`` (RGB8) or ``jpeg`` on the wire.
     """
 
-    def __init__(
-        self,
-        target: str,
-        *,
-        timeout: float = 2.0,
-        token: str | None = None,
-        retry: RetryPolicy | None = None,
-        image_encoding: str = "raw",
-        robot_id: str = "",
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-    ) -> None:
-        super().__init__(
-            target,
-            timeout=timeout,
-            token=token,
-            retry=retry or RetryPolicy(),
-            image_encoding=image_encoding,
-            robot_id=robot_id,
-            max_message_bytes=max_message_bytes,
-        )
-        self._channel = grpc.insecure_channel(self.target, options=self._options)
-        self._stub = vla_pb2_grpc.VlaServiceStub(self._channel)
+    _make_channel = staticmethod(grpc.insecure_channel)
 
     def _call(self, method: Any, request: Any, timeout: float | None) -> Any:
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
@@ -236,28 +220,7 @@ class VlaClient(_Base):
 class AsyncVlaClient(_Base):
     """``asyncio`` twin of :class:`VlaClient` (for the gateways' event loops)."""
 
-    def __init__(
-        self,
-        target: str,
-        *,
-        timeout: float = 2.0,
-        token: str | None = None,
-        retry: RetryPolicy | None = None,
-        image_encoding: str = "raw",
-        robot_id: str = "",
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-    ) -> None:
-        super().__init__(
-            target,
-            timeout=timeout,
-            token=token,
-            retry=retry or RetryPolicy(),
-            image_encoding=image_encoding,
-            robot_id=robot_id,
-            max_message_bytes=max_message_bytes,
-        )
-        self._channel = grpc.aio.insecure_channel(self.target, options=self._options)
-        self._stub = vla_pb2_grpc.VlaServiceStub(self._channel)
+    _make_channel = staticmethod(grpc.aio.insecure_channel)
 
     async def _call(self, method: Any, request: Any, timeout: float | None) -> Any:
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
