@@ -163,6 +163,19 @@ CONTROL_HZ: Final = 50
 ACTION_HORIZON: Final = 50  # H: one chunk = 1 s at 50 Hz
 DATASET_IMAGE_HZ: Final = 10
 
+# --- in-hand rotation axes (IMCopilot's ``axis`` on the wire) ----------------------------------
+
+ROTATION_AXES: Final[dict[str, tuple[float, float, float]]] = {
+    "z+": (0.0, 0.0, 1.0),
+    "z-": (0.0, 0.0, -1.0),
+    "x+": (1.0, 0.0, 0.0),
+    "x-": (-1.0, 0.0, 0.0),
+    "y+": (0.0, 1.0, 0.0),
+    "y-": (0.0, -1.0, 0.0),
+}
+"""Axis name -> unit vector; ``z+`` is counter-clockwise about vertical seen from above (the in-hand scenes
+hold the hand palm up, so the hand and world frames share z)."""
+
 # --- hand sources (who commands each hand on a tick) -------------------------------------------
 
 HAND_SOURCES: Final = ("vla", "copilot", "teleop", "hold")

@@ -14,19 +14,14 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
+
+from services.common import embodiment as emb
 
 CHECKPOINT_ROOT = Path(__file__).resolve().parent / "checkpoints"
 
-AXES: dict[str, tuple[float, float, float]] = {
-    "z+": (0.0, 0.0, 1.0),
-    "z-": (0.0, 0.0, -1.0),
-    "x+": (1.0, 0.0, 0.0),
-    "x-": (-1.0, 0.0, 0.0),
-    "y+": (0.0, 1.0, 0.0),
-    "y-": (0.0, -1.0, 0.0),
-}
-"""Axis names and their unit vectors in the palm-up hand frame (``z+`` = counter-clockwise about vertical)."""
+AXES: Final = emb.ROTATION_AXES
+"""Rotation axes by name (the contract's, ``services.common.embodiment.ROTATION_AXES``)."""
 
 
 @dataclass(frozen=True)

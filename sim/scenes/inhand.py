@@ -25,15 +25,8 @@ HAND_POS: Final = np.array([0.0, 0.0, 0.25])
 SIDE: Final = "right"
 OBJECT: Final = "object"
 
-AXES: Final[dict[str, tuple[float, float, float]]] = {
-    "z+": (0.0, 0.0, 1.0),
-    "z-": (0.0, 0.0, -1.0),
-    "x+": (1.0, 0.0, 0.0),
-    "x-": (-1.0, 0.0, 0.0),
-    "y+": (0.0, 1.0, 0.0),
-    "y-": (0.0, -1.0, 0.0),
-}
-"""Commanded rotation axes in the world frame; ``z+`` is counter-clockwise seen from above."""
+AXES: Final = emb.ROTATION_AXES
+"""Rotation axes by name (the contract's, ``services.common.embodiment.ROTATION_AXES``)."""
 
 
 @dataclass(frozen=True)
