@@ -37,7 +37,7 @@ from services.common import embodiment as emb
 from services.common.clients.vla import VlaMetadata, synthetic_observation
 from services.common.errors import UnavailableError, ValidationError
 from services.common.types import ActionChunk, Observation
-from services.vla_server.normalize import NormStats, load_norm_stats
+from services.vla_server.normalize import NormStats
 
 log = logging.getLogger(__name__)
 
@@ -183,22 +183,17 @@ class VlaEngine:
         **overrides: Any,
     ) -> VlaEngine:
         """Build from a checkpoint directory, or from a preset with seeded random weights."""
-        from services.vla_server import model as vla_model
+        from services.vla_server.loading import load_for_serving
 
-        if checkpoint:
-            model = vla_model.load_checkpoint(checkpoint, device=device)
-            checkpoint_id = _checkpoint_id(checkpoint)
-            preset = getattr(model.config, "name", "") or preset
-        else:
-            with torch.random.fork_rng(devices=[]):  # leave the caller's global RNG alone
-                torch.manual_seed(seed)  # same preset + seed → same weights on every replica
-                model = vla_model.build_model(preset, **overrides)
-            checkpoint_id = f"{preset}-init-seed{seed}"
-        model = model.to(device=device, dtype=_dtype(dtype, device))
-        tokenizer = vla_model.make_tokenizer(model.config, path=_tokenizer_path(checkpoint))
-        norm = load_norm_stats(checkpoint)
+        m = load_for_serving(preset, checkpoint, device=device, dtype=dtype, seed=seed, **overrides)
         return cls(
-            model, tokenizer, device=device, config=config, checkpoint_id=checkpoint_id, preset=preset, norm=norm
+            m.model,
+            m.tokenizer,
+            device=device,
+            config=config,
+            checkpoint_id=m.checkpoint_id,
+            preset=m.preset,
+            norm=m.norm,
         )
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -499,31 +494,3 @@ _SENSORS = ("state", "force", "tactile")
 
 def _is_identity(norm: NormStats) -> bool:
     return all(not norm.mean[k].any() and (norm.std[k] == 1).all() for k in (*_SENSORS, "actions"))
-
-
-def _dtype(name: str, device: str) -> torch.dtype:
-    if name == "auto":
-        return torch.bfloat16 if str(device).startswith("cuda") else torch.float32
-    table = {"float32": torch.float32, "fp32": torch.float32, "bfloat16": torch.bfloat16, "bf16": torch.bfloat16}
-    table |= {"float16": torch.float16, "fp16": torch.float16}
-    if name not in table:
-        raise ValueError(f"unknown dtype {name!r}; expected auto or one of {sorted(table)}")
-    return table[name]
-
-
-def _checkpoint_id(path: str) -> str:
-    from pathlib import Path
-
-    p = Path(path)
-    return p.name or str(p)
-
-
-def _tokenizer_path(checkpoint: str | None) -> str | None:
-    if not checkpoint:
-        return None
-    from pathlib import Path
-
-    for name in ("tokenizer.model", "tokenizer.json"):
-        if (Path(checkpoint) / name).exists():
-            return str(Path(checkpoint) / name)
-    return None

@@ -174,7 +174,10 @@ def test_checkpoint_norm_stats_wrap_the_model(tmp_path) -> None:  # type: ignore
     stats = NormStats.fit(data)
     ckpt = save_checkpoint(base.model, tmp_path / "demo-ckpt", extra={"norm_stats": stats.to_json()})
     served = VlaEngine.load(checkpoint=str(ckpt), config=EngineConfig(warmup=False))
-    assert served.checkpoint_id == "demo-ckpt" and served.norm is not None and base.norm is None
+    from services.vla_server.model.checkpoint import checkpoint_id
+
+    assert served.checkpoint_id == f"demo-ckpt-{checkpoint_id(ckpt)}"
+    assert served.norm is not None and base.norm is None
 
     obs = synthetic_observation(4)
     pre = Observation(
