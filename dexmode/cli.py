@@ -72,16 +72,7 @@ def _mount_all() -> None:
         if parent_name not in _PARENTS:
             _PARENTS[parent_name] = typer.Typer(no_args_is_help=True)
             app.add_typer(_PARENTS[parent_name], name=parent_name, help=f"{parent_name.capitalize()} things.")
-        try:
-            _mount(_PARENTS[parent_name], name, module, attr, help)
-        except (ModuleNotFoundError, AttributeError) as exc:
-            # Only a part of the tree that is not built yet may be missing; say so instead of hiding it.
-            missing = f"{module}.{attr}"
-
-            def unavailable(_missing: str = missing, _exc: str = str(exc)) -> None:
-                _fail(f"this command is not available in this install ({_missing}: {_exc})")
-
-            _PARENTS[parent_name].command(name, help=f"[unavailable] {help}")(unavailable)
+        _mount(_PARENTS[parent_name], name, module, attr, help)
 
 
 @app.command()
@@ -108,12 +99,13 @@ def up(
 def demo(
     out: Annotated[Path, typer.Option(help="Where the demo writes its outputs.")] = Path("out"),
     seconds: Annotated[float, typer.Option(help="Episode length in seconds.")] = 10.0,
+    synthetic: Annotated[bool, typer.Option(help="Only record a synthetic episode through the log.")] = False,
 ) -> None:
-    """Run the most complete main job on the embedded default and print what it did."""
+    """Run the main job on the embedded default (an autonomous episode) and print what it did."""
     from dexmode.demo import run_demo
 
     _setup_logging()
-    raise typer.Exit(run_demo(out=out, seconds=seconds))
+    raise typer.Exit(run_demo(out=out, seconds=seconds, mode="synthetic" if synthetic else "autonomous"))
 
 
 @health_app.command("grpc")

@@ -1,8 +1,8 @@
 """`make demo` / `dexmode demo`: the most complete main job on the embedded default.
 
-Today that is an autonomous episode through the whole stack when every service of the compose file is
-built (``autonomous``); otherwise a synthetic 10-second episode recorded through the real episode log
-(``synthetic``). Every line printed reports something that was done and read back.
+That is an autonomous episode through the whole stack (``autonomous``, the default). ``synthetic`` only
+records a synthetic episode through the real episode log and reads it back, with no servers. Every line
+printed reports something that was done and read back.
 """
 
 from __future__ import annotations
@@ -14,22 +14,15 @@ from pathlib import Path
 from services.common import embodiment as emb
 
 
-def run_demo(out: Path, seconds: float = 10.0, mode: str = "auto") -> int:
+def run_demo(out: Path, seconds: float = 10.0, mode: str = "autonomous") -> int:
     """Run the demo; returns a process exit code."""
-    if mode == "auto":
-        mode = "autonomous" if _stack_is_built() and _autonomous_available() else "synthetic"
+    if mode not in ("autonomous", "synthetic"):
+        raise ValueError(f"unknown demo mode {mode!r}; expected 'autonomous' or 'synthetic'")
     if mode == "autonomous":
         from dexmode.demo_autonomous import run_autonomous_demo
 
         return run_autonomous_demo(out=out, seconds=seconds)
     return run_synthetic_demo(out=out, seconds=seconds)
-
-
-def _stack_is_built() -> bool:
-    import importlib.util
-
-    needed = ("services.robot_gateway.cli", "services.vla_server.cli", "services.copilot_server.cli", "sim.cli")
-    return all(importlib.util.find_spec(m) is not None for m in needed)
 
 
 def run_synthetic_demo(out: Path, seconds: float = 10.0) -> int:
@@ -64,9 +57,3 @@ def run_synthetic_demo(out: Path, seconds: float = 10.0) -> int:
             print(f"[demo] wrote {plot} and {out / 'head_left.gif'} ({n} frames) from the log")
     print("[demo] embedded Redis stopped; the synthetic demo keeps nothing (its Redis had no persistence)")
     return 0
-
-
-def _autonomous_available() -> bool:
-    import importlib.util
-
-    return importlib.util.find_spec("dexmode.demo_autonomous") is not None

@@ -14,15 +14,13 @@ def test_cli_imports_no_heavy_dependency():
     assert out == "", f"dexmode.cli imported {out}"
 
 
-def test_every_mounted_command_is_available():
-    from typer.main import get_command
+def test_every_mounted_command_answers_help():
+    from typer.testing import CliRunner
 
-    from dexmode.cli import app
+    from dexmode.cli import _MOUNTS, app
 
-    def walk(cmd, path=()):
-        for name, sub in getattr(cmd, "commands", {}).items():
-            yield path + (name,), sub
-            yield from walk(sub, path + (name,))
-
-    unavailable = [" ".join(p) for p, c in walk(get_command(app)) if "[unavailable]" in (c.help or "")]
-    assert unavailable == []
+    runner = CliRunner()
+    for parent, name, *_ in _MOUNTS:
+        path = [name] if parent == "root" else [parent, name]
+        res = runner.invoke(app, [*path, "--help"])
+        assert res.exit_code == 0 and "Usage" in res.output, f"dexmode {' '.join(path)}: {res.output}"

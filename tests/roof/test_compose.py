@@ -51,8 +51,10 @@ def test_every_service_command_is_a_dexmode_command_that_exists():
         for word in spec.command[1:]:
             if word.startswith("-"):
                 break
-            group = group.commands[word]  # type: ignore[attr-defined]
-        assert "[unavailable]" not in (group.help or ""), f"{name}: {' '.join(spec.command)} is not built"
+            commands = group.commands  # type: ignore[attr-defined]
+            assert word in commands, f"{name}: `dexmode {' '.join(spec.command[1:])}` has no command {word!r}"
+            group = commands[word]
+        assert group.callback is not None, f"{name}: `{' '.join(spec.command)}` is a group, not a command"
 
 
 def test_interpolation_and_localisation():
