@@ -34,6 +34,10 @@ def train(
     threads: int = typer.Option(2, help="env worker threads"),
     seed: int = typer.Option(0),
     run_dir: Path = typer.Option(None, help="where metrics and resume state go (default runs/copilot/<skill>)"),
+    init_from: Path = typer.Option(
+        None, help="warm-start the teacher from an exported teacher.safetensors (or a skill dir holding one)"
+    ),
+    out: Path = typer.Option(None, help="checkpoint root to export into (default: the shipped checkpoints)"),
 ) -> None:
     """Train ``skill``; writes CSV + TensorBoard metrics (each reward term) and the shipped checkpoint."""
     from services.copilot_server.train import TrainOptions, run
@@ -49,6 +53,8 @@ def train(
         threads=threads,
         seed=seed,
         run_dir=run_dir,
+        checkpoint_root=out,
+        init_teacher=(init_from / "teacher.safetensors" if init_from and init_from.is_dir() else init_from),
     )
     run(opts)
 

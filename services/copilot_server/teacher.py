@@ -116,6 +116,25 @@ class TeacherTrainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.runner.save(str(self.state_path), infos={"env_steps": self.env_steps})
 
+    def init_from(self, path: Path) -> None:
+        """Warm-start the actor (normalizers, encoder, head) from an exported ``teacher.safetensors``.
+
+        The critic starts fresh; pair this with ``critic_warmup`` iterations in :meth:`learn` so the first PPO
+        updates do not follow advantages from an untrained value function.
+        """
+        from safetensors.torch import load_file
+
+        sd = load_file(str(path))
+        actor = self.actor
+        parts = {"obs_normalizer": actor.obs_normalizer, "priv_normalizer": actor.priv_normalizer}
+        parts |= {"encoder": actor.encoder, "head": actor.mlp}
+        for prefix, module in parts.items():
+            sub = {k[len(prefix) + 1 :]: v for k, v in sd.items() if k.startswith(prefix + ".")}
+            try:
+                module.load_state_dict(sub)
+            except RuntimeError as err:
+                raise ValueError(f"{path}: {prefix} does not fit this teacher's shapes: {err}") from None
+
     def load(self) -> bool:
         if not self.state_path.is_file():
             return False
@@ -129,8 +148,13 @@ class TeacherTrainer:
         log: MetricsLog,
         every: int = 10,
         on_checkpoint: Callable[[TeacherTrainer], None] | None = None,
+        critic_warmup: int = 0,
     ) -> None:
-        """PPO until ``total_steps`` env-steps; checkpoints every ``every`` iterations (and at the end)."""
+        """PPO until ``total_steps`` env-steps; checkpoints every ``every`` iterations (and at the end).
+
+        The first ``critic_warmup`` iterations train only the critic (the actor's parameters are frozen), for a
+        warm-started actor with a fresh critic.
+        """
         from tqdm import tqdm
 
         alg, env = self.runner.alg, self.env
@@ -148,7 +172,14 @@ class TeacherTrainer:
                     alg.process_env_step(obs, rewards, dones, extras)
                     stats.add(rewards, dones, extras)
                 alg.compute_returns(obs)  # GAE over the rollout, bootstrapped from the last value
+            frozen = it < critic_warmup
+            for p in self.actor.parameters():
+                p.requires_grad_(not frozen)
             losses = alg.update()  # PPO epochs over minibatches
+            if frozen:  # the adaptive schedule saw KL = 0 and raised the rate; the actor must start at the base rate
+                alg.learning_rate = self.cfg.learning_rate
+                for group in alg.optimizer.param_groups:
+                    group["lr"] = self.cfg.learning_rate
             self.env_steps += per_iter
             it += 1
             row = {"env_steps": self.env_steps, "lr": alg.learning_rate, **losses, **stats.flush()}

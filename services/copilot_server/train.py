@@ -42,6 +42,10 @@ class TrainOptions:
     seed: int = 0
     run_dir: Path | None = None
     checkpoint_root: Path | None = None
+    init_teacher: Path | None = None
+    """Warm-start the teacher's actor from this exported ``teacher.safetensors`` (fresh critic)."""
+    critic_warmup: int = 20
+    """Critic-only iterations after a warm start."""
     teacher: TeacherConfig = TeacherConfig()
     student: StudentConfig = StudentConfig()
 
@@ -109,7 +113,8 @@ class Exporter:
         self.record.update(
             {
                 "command": f"dexmode train copilot --skill {self.opts.skill} --object {self.opts.objects} "
-                f"--steps {self.opts.teacher_steps} --student-steps {self.opts.student_steps} --seed {self.opts.seed}",
+                f"--steps {self.opts.teacher_steps} --student-steps {self.opts.student_steps} --seed {self.opts.seed}"
+                + (f" --init-from {self.opts.init_teacher}" if self.opts.init_teacher else ""),
                 "seed": self.opts.seed,
                 "objects": list(self.spec.objects),
                 "num_envs": self.opts.num_envs,
@@ -146,8 +151,11 @@ def run(opts: TrainOptions) -> None:
         wall_file.write_text(json.dumps({"wall_s": exporter.wall_s()}))
 
     teacher = TeacherTrainer(env, opts.teacher, run_dir)
-    if opts.resume or opts.phase == "student":
-        teacher.load()
+    warmup = 0
+    resumed = (opts.resume or opts.phase == "student") and teacher.load()
+    if opts.init_teacher is not None and not resumed:
+        teacher.init_from(opts.init_teacher)
+        warmup = opts.critic_warmup
     if opts.phase in ("teacher", "both"):
         log = MetricsLog(run_dir / "teacher.csv", prefix="teacher/")
 
@@ -157,7 +165,7 @@ def run(opts: TrainOptions) -> None:
                 "teacher", t.deterministic(), teacher_env_steps=t.env_steps, teacher_wall_s=exporter.wall_s()
             )
 
-        teacher.learn(opts.teacher_steps, log, on_checkpoint=on_teacher)
+        teacher.learn(opts.teacher_steps, log, on_checkpoint=on_teacher, critic_warmup=warmup)
         log.close()
     if opts.phase in ("student", "both") and opts.student_steps > 0:
         student = StudentTrainer(env, teacher.deterministic(), opts.student, run_dir)

@@ -43,3 +43,39 @@ def test_tiny_run_exports_resumes_and_logs_reward_terms(tmp_path: Path) -> None:
     # the served engine loads what the trainer exported
     engine = CopilotEngine.from_checkpoints(tmp_path / "ckpt")
     assert engine.skills["rotate"].config.checkpoint_id.startswith("rotate-")
+
+
+def test_warm_start_loads_the_exported_actor_and_warms_the_critic_first(tmp_path: Path) -> None:
+    per_iter = 24 * 12
+    base = TrainOptions(
+        skill="rotate",
+        objects="all",
+        teacher_steps=per_iter,
+        student_steps=0,
+        num_envs=12,
+        threads=1,
+        run_dir=tmp_path / "a",
+        checkpoint_root=tmp_path / "ckpt_a",
+    )
+    run(base)
+    exported = tmp_path / "ckpt_a" / "rotate" / "teacher.safetensors"
+    before = load_file(str(exported))
+    # one critic-only iteration: the warm-started actor comes out exactly as it went in
+    warm = TrainOptions(
+        **{
+            **base.__dict__,
+            "run_dir": tmp_path / "b",
+            "checkpoint_root": tmp_path / "ckpt_b",
+            "init_teacher": exported,
+            "critic_warmup": 1,
+        }
+    )
+    run(warm)
+    after = load_file(str(tmp_path / "ckpt_b" / "rotate" / "teacher.safetensors"))
+    for k in before:
+        if "normalizer" not in k:  # the observation statistics keep updating during the rollout
+            assert torch.equal(before[k], after[k]), k
+    cfg = json.loads((tmp_path / "ckpt_b" / "rotate" / "config.json").read_text())
+    assert "--init-from" in cfg["training"]["command"]
+    with (tmp_path / "b" / "teacher.csv").open() as f:
+        assert float(next(csv.DictReader(f))["lr"]) == base.teacher.learning_rate
