@@ -2,16 +2,17 @@
 
     .venv/bin/python benchmarks/vla_serving.py [--preset tiny] [--device cpu] [--iters 60] [--seconds 4] [--json]
 
-Latency: one client, 3 cameras at 224² (raw RGB8 and JPEG on the wire). "in-process" is
-``await engine.infer(obs)`` timed on the server's own event loop (the same queue and batch path the
-servicer uses, minus protobuf and the network); "gRPC" is ``VlaClient.infer`` on loopback, timed by the
-caller, so it includes client-side encoding (JPEG too) and server-side decoding. Calls alternate so
-machine noise hits both alike.
+Latency: one client, 3 cameras at 224² (raw RGB8 and JPEG on the wire), against ``dexmode serve vla`` in its
+own process. "in-process" is ``await engine.infer(obs)`` on an identical engine in this process (the same
+queue and batch path the servicer uses, minus protobuf and the network); "gRPC" is ``VlaClient.infer`` on
+loopback, timed by the caller, so it includes client-side encoding (JPEG too) and server-side decoding.
+Calls alternate so machine noise hits both alike.
 
-Three overhead figures: the p50 difference (the budget's definition; on a busy machine it also counts
-the waits for a core at each extra thread hop), the p50 of ``round trip - server handler time`` per
-call (transport alone), and the extra CPU time per gRPC call (client + server; what the overhead would
-be on an idle machine).
+Overhead figures: the p50 difference (the budget's definition), the p50 of ``round trip - server handler
+time`` (transport and codecs), the p50 of a null RPC (``GetMetadata``) after the same idle gap, and the
+overhead minus that null RPC (what our code adds over what any unary gRPC call costs on this machine). A
+calibration line first prints the loopback TCP round trip back to back and after 50 ms idle: on a VM, waking
+a halted vCPU makes every thread hop after an idle gap expensive.
 
 Throughput: N closed-loop clients (1, 4, 8, 16) for a fixed time against one server with batching on
 (max_batch 16, 2 ms window) and off (max_batch 1).
@@ -25,9 +26,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import socket
+import subprocess
+import sys
 import time
 from typing import Any
 
+import grpc
 import numpy as np
 import torch
 
@@ -55,36 +60,88 @@ def _server(args: argparse.Namespace, max_batch: int, delay_ms: float) -> Server
     return ServerThread(VlaServer(VlaServerConfig(host="127.0.0.1", port=0), engine)).start()
 
 
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+class _ServerProcess:
+    """``dexmode serve vla`` in its own process, as a robot would meet it (no shared GIL with the client)."""
+
+    def __init__(self, args: argparse.Namespace, max_batch: int, delay_ms: float) -> None:
+        self.port = _free_port()
+        cmd = [sys.executable, "-m", "dexmode.cli", "serve", "vla", "--preset", args.preset, "--device", args.device]
+        cmd += ["--dtype", args.dtype, "--host", "127.0.0.1", "--port", str(self.port), "--threads", str(args.threads)]
+        cmd += ["--max-batch", str(max_batch), "--max-queue-delay-ms", str(delay_ms), "--log-level", "warning"]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    def wait_serving(self, client: VlaClient, timeout: float = 180.0) -> None:
+        from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+        stub = health_pb2_grpc.HealthStub(client._channel)
+        stop_at = time.monotonic() + timeout
+        while time.monotonic() < stop_at:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"vla server exited: {self.proc.stderr.read() if self.proc.stderr else ''}")
+            try:
+                status = stub.Check(health_pb2.HealthCheckRequest(), timeout=1).status
+                if status == health_pb2.HealthCheckResponse.SERVING:
+                    return
+            except grpc.RpcError:
+                pass
+            time.sleep(0.2)
+        raise TimeoutError("vla server did not report SERVING")
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(15)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
 def latency(args: argparse.Namespace) -> dict[str, Any]:
-    """p50/p99 of in-process and gRPC calls, one at a time, raw and JPEG."""
-    srv = _server(args, max_batch=16, delay_ms=2.0)
-    engine = srv.server.engine
-    assert engine is not None
+    """p50/p99 of in-process and gRPC calls, one at a time, raw and JPEG, against a server process.
+
+    Each round runs, in turn: the in-process call (this process's own engine, same preset and threads), the gRPC
+    ``Infer``, and a null RPC (``GetMetadata``: a small unary through the same server, interceptors included)
+    issued after the same idle gap as the ``Infer`` (the length of one in-process call). The null RPC is the
+    floor any unary call pays on this machine; ``overhead - null`` is what our code adds on top of it.
+    """
+    engine = VlaEngine.load(
+        args.preset, device=args.device, dtype=args.dtype, config=EngineConfig(max_batch=16, max_queue_delay_ms=2.0)
+    )
+    loop = asyncio.new_event_loop()
+    loop.run_until_complete(engine.start())
+    server = _ServerProcess(args, max_batch=16, delay_ms=2.0)
     obs = synthetic_observation(0)
 
-    async def timed_in_process(seed: int) -> float:
+    def in_process(seed: int) -> float:
         t0 = time.perf_counter()
-        await engine.infer(obs, seed=seed, num_steps=args.num_steps)
+        loop.run_until_complete(engine.infer(obs, seed=seed, num_steps=args.num_steps))
         return 1e3 * (time.perf_counter() - t0)
 
     out: dict[str, Any] = {}
     try:
         for encoding in ("raw", "jpeg"):
-            with VlaClient(f"127.0.0.1:{srv.port}", timeout=30, token="", image_encoding=encoding) as client:
-                for k in range(5):  # warm the channel and the JIT-free paths
+            with VlaClient(f"127.0.0.1:{server.port}", timeout=60, token="", image_encoding=encoding) as client:
+                server.wait_serving(client)
+                for k in range(5):  # warm the channel, the allocator and both engines
                     client.infer(obs, seed=k, num_steps=args.num_steps)
-                    srv.call(timed_in_process(k))
-                local, remote, server_ms = [], [], []
-                cpu_local = cpu_remote = 0.0
+                    in_process(k)
+                local, remote, server_ms, null = [], [], [], []
                 for k in range(args.iters):
-                    c0 = time.process_time()
-                    local.append(srv.call(timed_in_process(k)))
-                    c1 = time.process_time()
+                    local.append(in_process(k))
                     t0 = time.perf_counter()
                     chunk = client.infer(obs, seed=k, num_steps=args.num_steps)
                     remote.append(1e3 * (time.perf_counter() - t0))
-                    cpu_local, cpu_remote = cpu_local + c1 - c0, cpu_remote + time.process_time() - c1
                     server_ms.append(chunk.server_ms)
+                    time.sleep(local[-1] / 1e3)  # the same idle gap the server saw before the Infer
+                    t0 = time.perf_counter()
+                    client.metadata()
+                    null.append(1e3 * (time.perf_counter() - t0))
+            overhead = _pct(remote, 50) - _pct(local, 50)
             out[encoding] = {
                 "in_process_p50_ms": _pct(local, 50),
                 "in_process_p99_ms": _pct(local, 99),
@@ -92,13 +149,53 @@ def latency(args: argparse.Namespace) -> dict[str, Any]:
                 "grpc_p99_ms": _pct(remote, 99),
                 "server_p50_ms": _pct(server_ms, 50),
                 "wire_p50_ms": _pct([r - s for r, s in zip(remote, server_ms, strict=True)], 50),
-                "overhead_p50_ms": _pct(remote, 50) - _pct(local, 50),
-                # CPU time of the whole process (client, server, model) per call: immune to waiting for a core.
-                "cpu_overhead_ms": 1e3 * (cpu_remote - cpu_local) / args.iters,
+                "overhead_p50_ms": overhead,
+                "null_rpc_p50_ms": _pct(null, 50),
+                "overhead_over_null_p50_ms": overhead - _pct(null, 50),
             }
     finally:
-        srv.stop()
+        server.stop()
+        loop.run_until_complete(engine.stop())
+        loop.close()
     return out
+
+
+def calibrate() -> dict[str, float]:
+    """Loopback TCP round trip between two processes, back to back and after a 50 ms idle gap.
+
+    On a VM a halted vCPU takes a while to wake, and every thread hop of an RPC pays it after an idle gap;
+    this separates what the machine charges from what the server does.
+    """
+    port = _free_port()
+    code = (
+        "import socket,sys\n"
+        f"s=socket.socket();s.setsockopt(socket.SOL_SOCKET,socket.SO_REUSEADDR,1);s.bind(('127.0.0.1',{port}))\n"
+        "s.listen(1);c,_=s.accept();c.setsockopt(socket.IPPROTO_TCP,socket.TCP_NODELAY,1)\n"
+        "while True:\n d=c.recv(65536)\n if not d: break\n if d.endswith(b'!'): c.sendall(b'y')\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        for _ in range(100):
+            try:
+                sock = socket.create_connection(("127.0.0.1", port))
+                break
+            except OSError:
+                time.sleep(0.05)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        res: dict[str, float] = {}
+        for label, gap in (("tcp_rtt_back_to_back_us", 0.0), ("tcp_rtt_after_50ms_idle_us", 0.05)):
+            rtts = []
+            for _ in range(40):
+                time.sleep(gap)
+                t0 = time.perf_counter()
+                sock.sendall(b"x" * 999 + b"!")
+                sock.recv(1)
+                rtts.append(1e6 * (time.perf_counter() - t0))
+            res[label] = _pct(rtts, 50)
+        sock.close()
+    finally:
+        proc.wait(5)
+    return res
 
 
 async def _closed_loop(target: str, n: int, seconds: float) -> tuple[float, list[float]]:
@@ -173,24 +270,27 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
+    cal = calibrate()
     lat = latency(args)
     import os
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"\n== latency, 1 client, 3x224² images, {args.num_steps} steps, preset {args.preset} on {args.device} ==")
     print(f"(load average {load:.1f} on {os.cpu_count()} cores; torch threads {args.threads})")
+    print(
+        f"(machine: loopback TCP round trip {cal['tcp_rtt_back_to_back_us']:.0f} us back to back, "
+        f"{cal['tcp_rtt_after_50ms_idle_us']:.0f} us after a 50 ms idle gap)"
+    )
     head = f"{'wire':6} {'in-proc p50':>12} {'p99':>8} {'gRPC p50':>10} {'p99':>8} {'overhead p50':>13}"
-    print(f"{head} {'rtt-server':>11} {'cpu overhead':>13}")
+    print(f"{head} {'rtt-server':>11} {'null RPC':>9} {'over null':>10}")
     for enc, r in lat.items():
         print(
             f"{enc:6} {r['in_process_p50_ms']:12.2f} {r['in_process_p99_ms']:8.2f} {r['grpc_p50_ms']:10.2f} "
             f"{r['grpc_p99_ms']:8.2f} {r['overhead_p50_ms']:13.2f} {r['wire_p50_ms']:11.2f} "
-            f"{r['cpu_overhead_ms']:13.2f}"
+            f"{r['null_rpc_p50_ms']:9.2f} {r['overhead_over_null_p50_ms']:10.2f}"
         )
     print("(overhead = gRPC p50 - in-process p50; rtt-server = p50 of round trip minus the server's handler time;")
-    print(
-        " cpu overhead = extra CPU ms per gRPC call, client + server, which waiting for a busy core does not inflate)"
-    )
+    print(" null RPC = GetMetadata after the same idle gap: what any unary call costs here; over null = overhead - it)")
 
     if args.skip_throughput:
         return
@@ -215,7 +315,8 @@ def main() -> None:
     for name, b in budgets.items():
         print(f"{name:22} {b['value']:7.2f}  budget {b['budget']:.1f}  {'OK' if b['ok'] else 'MISSED'}")
     if args.json:
-        print(json.dumps({"latency": lat, "throughput": thr, "budgets": budgets, "preset": args.preset}))
+        report = {"latency": lat, "throughput": thr, "budgets": budgets, "machine": cal, "preset": args.preset}
+        print(json.dumps(report))
 
 
 if __name__ == "__main__":

@@ -6,7 +6,10 @@ Every failure raises :class:`DecodeError` naming the field, so servers can answe
 from __future__ import annotations
 
 import io
-from collections.abc import Sequence
+import threading
+from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import numpy as np
 
@@ -60,14 +63,15 @@ def decode_tensor(
     if n > MAX_TENSOR_ELEMENTS:
         raise DecodeError(f"{field}.shape", f"{n} elements exceeds the limit of {MAX_TENSOR_ELEMENTS}")
     dt = _DTYPES[msg.dtype]
-    if len(msg.data) != n * dt.itemsize:
+    data = msg.data  # every read of a bytes field copies it out of the message: read it once
+    if len(data) != n * dt.itemsize:
         raise DecodeError(
-            f"{field}.data", f"{len(msg.data)} bytes do not match shape {list(dims)} of {msg.dtype} ({n * dt.itemsize})"
+            f"{field}.data", f"{len(data)} bytes do not match shape {list(dims)} of {msg.dtype} ({n * dt.itemsize})"
         )
     if shape is not None and not _shape_matches(shape, dims):
         want = ["*" if s is None else s for s in shape]
         raise DecodeError(f"{field}.shape", f"expected {want}, got {list(dims)}")
-    arr = np.frombuffer(msg.data, dtype=dt).reshape(dims).astype(dt.newbyteorder("="), copy=True)
+    arr = np.frombuffer(data, dtype=dt).reshape(dims).astype(dt.newbyteorder("="), copy=True)
     if finite and arr.dtype.kind == "f" and not np.isfinite(arr).all():
         raise DecodeError(field, "contains NaN or Inf")
     return arr
@@ -79,30 +83,81 @@ def _shape_matches(want: Sequence[int | None], dims: tuple[int, ...]) -> bool:
 
 def encode_image(rgb: np.ndarray, encoding: str = "raw", quality: int = 90) -> tensor_pb2.Image:
     """Encode an ``[H, W, 3]`` uint8 frame as raw RGB8 or JPEG."""
-    rgb = np.asarray(rgb)
-    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise DecodeError("image", f"expected [H, W, 3] uint8, got {list(rgb.shape)} {rgb.dtype}")
-    h, w = rgb.shape[:2]
-    if encoding == "raw":
-        return tensor_pb2.Image(
-            height=h, width=w, encoding=tensor_pb2.Image.RGB8, data=np.ascontiguousarray(rgb).tobytes()
-        )
+    msg = tensor_pb2.Image()
+    encode_images_into({"image": msg}, {"image": rgb}, encoding, quality)
+    return msg
+
+
+def encode_images_into(dst: Any, frames: Mapping[str, np.ndarray], encoding: str = "raw", quality: int = 90) -> None:
+    """Encode ``frames`` into the ``Image`` messages ``dst[name]`` (a proto map or a dict of messages), in place.
+
+    In place, because a message passed to a constructor is copied whole (450 KB for three raw 224² frames).
+    JPEG frames are encoded in parallel on a small shared pool (PIL releases the GIL while it compresses).
+    """
+    if encoding not in ("raw", "jpeg"):
+        raise DecodeError("image.encoding", f"unknown encoding {encoding!r}; expected 'raw' or 'jpeg'")
+    arrays: dict[str, np.ndarray] = {}
+    for name, rgb in frames.items():
+        arr = np.asarray(rgb)
+        if arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[2] != 3:
+            raise DecodeError(f"images[{name}]", f"expected [H, W, 3] uint8, got {list(arr.shape)} {arr.dtype}")
+        arrays[name] = arr
     if encoding == "jpeg":
-        return tensor_pb2.Image(height=h, width=w, encoding=tensor_pb2.Image.JPEG, data=encode_jpeg(rgb, quality))
-    raise DecodeError("image.encoding", f"unknown encoding {encoding!r}; expected 'raw' or 'jpeg'")
+        kind = tensor_pb2.Image.JPEG
+        todo = list(arrays.values())
+        rest = [codec_pool().submit(encode_jpeg, a, quality) for a in todo[1:]]
+        payloads = [encode_jpeg(todo[0], quality)] if todo else []  # the caller's thread takes one frame
+        payloads += [f.result() for f in rest]
+    else:
+        kind = tensor_pb2.Image.RGB8
+        payloads = [np.ascontiguousarray(a).tobytes() for a in arrays.values()]
+    for (name, arr), data in zip(arrays.items(), payloads, strict=True):
+        msg = dst[name]
+        msg.height, msg.width, msg.encoding, msg.data = arr.shape[0], arr.shape[1], kind, data
+
+
+def decode_images(
+    msgs: Mapping[str, tensor_pb2.Image], prefix: str = "images", *, parallel: bool = True
+) -> dict[str, np.ndarray]:
+    """Decode a map of frames; JPEG frames in parallel on the shared pool when there are several."""
+    items = list(msgs.items())
+    if parallel and len(items) > 1 and any(m.encoding == tensor_pb2.Image.JPEG for _, m in items):
+        rest = [codec_pool().submit(decode_image, m, f"{prefix}[{k}]") for k, m in items[1:]]
+        k0, m0 = items[0]
+        first = decode_image(m0, f"{prefix}[{k0}]")  # the caller's thread takes one frame
+        return {k0: first} | {k: f.result() for (k, _), f in zip(items[1:], rest, strict=True)}
+    return {k: decode_image(m, f"{prefix}[{k}]") for k, m in items}
+
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def codec_pool() -> ThreadPoolExecutor:
+    """The process-wide pool of JPEG workers (4 threads, created on first use)."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(4, thread_name_prefix="jpeg")
+        return _POOL
 
 
 def decode_image(msg: tensor_pb2.Image, field: str = "image") -> np.ndarray:
-    """Decode an ``Image`` to ``[H, W, 3]`` uint8, checking its declared size."""
+    """Decode an ``Image`` to ``[H, W, 3]`` uint8, checking its declared size.
+
+    RGB8 frames come back as a read-only view of the received bytes (no copy: a 224² frame is 150 KB and the
+    model only reads it).
+    """
     h, w = int(msg.height), int(msg.width)
     if h <= 0 or w <= 0 or h * w > 4096 * 4096:
         raise DecodeError(f"{field}.height/width", f"invalid size {h}x{w}")
+    data = msg.data  # one copy out of the message; each further read of the field would copy again
     if msg.encoding == tensor_pb2.Image.RGB8:
-        if len(msg.data) != h * w * 3:
-            raise DecodeError(f"{field}.data", f"{len(msg.data)} bytes do not match RGB8 {h}x{w} ({h * w * 3})")
-        return np.frombuffer(msg.data, dtype=np.uint8).reshape(h, w, 3).copy()
+        if len(data) != h * w * 3:
+            raise DecodeError(f"{field}.data", f"{len(data)} bytes do not match RGB8 {h}x{w} ({h * w * 3})")
+        return np.frombuffer(data, dtype=np.uint8).reshape(h, w, 3)
     if msg.encoding == tensor_pb2.Image.JPEG:
-        rgb = decode_jpeg(msg.data, field=f"{field}.data")
+        rgb = decode_jpeg(data, field=f"{field}.data")
         if rgb.shape[:2] != (h, w):
             raise DecodeError(f"{field}.data", f"JPEG is {rgb.shape[0]}x{rgb.shape[1]}, header says {h}x{w}")
         return rgb
@@ -124,7 +179,8 @@ def decode_jpeg(data: bytes, field: str = "jpeg") -> np.ndarray:
         with PILImage.open(io.BytesIO(data)) as im:
             if im.format != "JPEG":
                 raise DecodeError(field, f"not a JPEG (found {im.format})")
-            return np.asarray(im.convert("RGB"), dtype=np.uint8).copy()
+            rgb = im if im.mode == "RGB" else im.convert("RGB")
+            return np.asarray(rgb, dtype=np.uint8)
     except DecodeError:
         raise
     except Exception as exc:  # PIL raises many types for corrupt data

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from services.common import embodiment as emb
-from services.common.codec import decode_image, decode_tensor, encode_image, encode_tensor
+from services.common.codec import decode_images, decode_tensor, encode_images_into, encode_tensor
 from services.common.errors import ValidationError
 from services.common.proto_gen.dexmode.v1 import copilot_pb2, vla_pb2
 
@@ -77,20 +77,26 @@ class Observation:
             raise ValidationError("prompt", f"expected str, got {type(self.prompt).__name__}")
 
     def to_proto(self, image_encoding: str = "raw") -> vla_pb2.Observation:
-        return vla_pb2.Observation(
-            images={k: encode_image(v, image_encoding) for k, v in self.images.items()},
-            prompt=self.prompt,
-            state=encode_tensor(self.state),
-            force=encode_tensor(self.force),
-            tactile=encode_tensor(self.tactile),
-            step=self.step,
-            timestamp=self.timestamp,
-        )
+        return self.fill_proto(vla_pb2.Observation(), image_encoding)
+
+    def fill_proto(self, msg: vla_pb2.Observation, image_encoding: str = "raw") -> vla_pb2.Observation:
+        """Write this observation into ``msg`` in place (e.g. ``request.observation``: no copy of the frames)."""
+        encode_images_into(msg.images, self.images, image_encoding)
+        msg.prompt, msg.step, msg.timestamp = self.prompt, self.step, self.timestamp
+        msg.state.CopyFrom(encode_tensor(self.state))
+        msg.force.CopyFrom(encode_tensor(self.force))
+        msg.tactile.CopyFrom(encode_tensor(self.tactile))
+        return msg
 
     @classmethod
-    def from_proto(cls, msg: vla_pb2.Observation) -> Observation:
-        """Decode; every failure is a DecodeError or ValidationError naming the field."""
-        images = {k: decode_image(v, f"observation.images[{k}]") for k, v in msg.images.items()}
+    def from_proto(cls, msg: vla_pb2.Observation, images: Mapping[str, np.ndarray] | None = None) -> Observation:
+        """Decode; every failure is a DecodeError or ValidationError naming the field.
+
+        JPEG frames decode in parallel on the codec pool; raw frames are read-only views of the message bytes.
+        ``images`` passes frames the caller already decoded (e.g. on its own executor).
+        """
+        if images is None:
+            images = decode_images(msg.images, "observation.images")
         return cls(
             images=images,
             prompt=msg.prompt,

@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import asyncio
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import grpc
 
-from services.common.codec import encode_tensor
+from services.common.codec import codec_pool, decode_image, encode_tensor
 from services.common.errors import ValidationError
 from services.common.proto_gen.dexmode.v1 import tensor_pb2, vla_pb2, vla_pb2_grpc
 from services.common.types import Observation
@@ -25,24 +24,27 @@ DEFAULT_MAX_REQUEST_BYTES = 8 << 20
 class VlaServicer(vla_pb2_grpc.VlaServiceServicer):
     """``dexmode.v1.VlaService`` over one engine.
 
-    JPEG frames are decoded on a small thread pool (PIL releases the GIL), so many robots' frames decode
-    in parallel and the event loop that forms batches never stalls on them; raw frames decode inline.
+    JPEG frames are decoded on the codec pool, one frame per worker (PIL releases the GIL), so a message's
+    frames and many robots' frames decode in parallel and the event loop that forms batches never stalls on
+    them; raw frames are zero-copy views, decoded inline.
     """
 
-    def __init__(
-        self, engine: VlaEngine, max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES, decode_threads: int = 4
-    ) -> None:
+    def __init__(self, engine: VlaEngine, max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES) -> None:
         self.engine = engine
         self.max_request_bytes = max_request_bytes
-        self._decode_pool = ThreadPoolExecutor(decode_threads, thread_name_prefix="vla-decode")
 
     def close(self) -> None:
-        self._decode_pool.shutdown(wait=False, cancel_futures=True)
+        """Nothing to release: the codec pool is process-wide."""
 
     async def _observation(self, msg: vla_pb2.Observation) -> Observation:
-        if any(img.encoding == tensor_pb2.Image.JPEG for img in msg.images.values()):
-            return await asyncio.get_running_loop().run_in_executor(self._decode_pool, Observation.from_proto, msg)
-        return Observation.from_proto(msg)
+        items = list(msg.images.items())
+        if not any(img.encoding == tensor_pb2.Image.JPEG for _, img in items):
+            return Observation.from_proto(msg)
+        loop, pool = asyncio.get_running_loop(), codec_pool()
+        frames = await asyncio.gather(
+            *(loop.run_in_executor(pool, decode_image, img, f"observation.images[{k}]") for k, img in items)
+        )
+        return Observation.from_proto(msg, images=dict(zip((k for k, _ in items), frames, strict=True)))
 
     async def Infer(self, request: vla_pb2.InferRequest, context: grpc.aio.ServicerContext) -> vla_pb2.InferResponse:
         t0 = time.monotonic()

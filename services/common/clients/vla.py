@@ -117,13 +117,9 @@ def make_request(
     obs: Observation, *, seed: int | None, num_steps: int, image_encoding: str, robot_id: str
 ) -> vla_pb2.InferRequest:
     """The ``InferRequest`` for one observation (``seed=None``: the server picks the noise)."""
-    return vla_pb2.InferRequest(
-        observation=obs.to_proto(image_encoding),
-        seed=seed or 0,
-        has_seed=seed is not None,
-        num_steps=num_steps,
-        robot_id=robot_id,
-    )
+    req = vla_pb2.InferRequest(seed=seed or 0, has_seed=seed is not None, num_steps=num_steps, robot_id=robot_id)
+    obs.fill_proto(req.observation, image_encoding)  # in place: a constructor argument would be copied whole
+    return req
 
 
 class _Base:
