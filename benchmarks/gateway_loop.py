@@ -2,10 +2,16 @@
 
     .venv/bin/python benchmarks/gateway_loop.py [--ticks 5000] [--seconds 10] [--json]
 
-1. Tick overhead: the loop unpaced on the ``null`` backend, logging through the real episode-log
+1. Tick overhead: the loop on the ``null`` backend, logging through the real episode-log
    writer to Redis when ``REDIS_URL`` (or 127.0.0.1:6379) answers; once holding (teleop mode, no
    operator) and once executing chunks from an in-process constant source (the chunk path
-   without inference). Budget (DESIGN §10): p99 <= 0.5 ms.
+   without inference). Budget (DESIGN §10): p99 <= 0.5 ms. It runs twice: ``lockstep`` (ticks back
+   to back: the work of a tick with warm caches) and ``realtime`` (paced at 50 Hz, as on the robot).
+   On a shared 2-vCPU VM the paced tick costs several times the back-to-back one even when the
+   pacer spins instead of sleeping (measured: 0.068 vs 0.35 ms p50, one thread, memory sink), and
+   re-running part of the tick during the spin halves it: what is lost between ticks is the cache
+   contents, not the CPU. A dedicated core (isolcpus, as a robot host would give the loop) is the
+   setting the budget is meant for.
 2. End to end: the ``mujoco`` backend in real time with a ``tiny`` VLA server process over gRPC
    (random weights: the figure is the loop, not the policy): tick rate, overruns, chunk latency.
 """
@@ -106,9 +112,9 @@ def end_to_end(seconds: float) -> dict[str, object]:
 
     from services.robot_gateway.clients import vla_infer_factory
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
     proc = _start_vla(port)
     try:
         cfg = GatewayConfig(backend="mujoco", vla_target=f"127.0.0.1:{port}")
@@ -133,7 +139,9 @@ def end_to_end(seconds: float) -> dict[str, object]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=1500, help="ticks per tick-overhead run")
-    ap.add_argument("--clock", default="realtime", help="tick-overhead pacing: realtime (50 Hz) | lockstep (unpaced)")
+    ap.add_argument(
+        "--clock", default="both", help="tick-overhead pacing: realtime (50 Hz) | lockstep (unpaced) | both"
+    )
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--skip-e2e", action="store_true")
     ap.add_argument("--json", action="store_true")
@@ -141,18 +149,25 @@ def main() -> None:
     from services.robot_gateway.server import SWITCH_INTERVAL_S
 
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # as the gateway process runs
-    res: dict[str, object] = {"tick_overhead": tick_overhead(args.ticks, args.clock)}
+    clocks = ("lockstep", "realtime") if args.clock == "both" else (args.clock,)
+    res: dict[str, object] = {f"tick_overhead_{c}": tick_overhead(args.ticks, c) for c in clocks}
     if not args.skip_e2e:
         res["end_to_end"] = end_to_end(args.seconds)
     if args.json:
         print(json.dumps(res, indent=2))
         return
-    to = res["tick_overhead"]
-    for name in ("hold", "chunks"):
-        r = to[name]  # type: ignore[index]
-        print(f"tick overhead [{name:6s}] null backend, {to['clock']}, {r['sink']} log: wall p50 {r['p50_ms']:.3f} ms "  # type: ignore[index]
-              f"p99 {r['p99_ms']:.3f} ms max {r['max_ms']:.2f} ms | thread CPU p50 {r['cpu_p50_ms']:.3f} "
-              f"p99 {r['cpu_p99_ms']:.3f} ms | budget p99 <= {BUDGET_P99_MS} ms")  # fmt: skip
+    for c in clocks:
+        to = res[f"tick_overhead_{c}"]
+        for name in ("hold", "chunks"):
+            r = to[name]  # type: ignore[index]
+            print(f"tick overhead [{name:6s}] null backend, {c:8s}, {r['sink']} log: wall p50 {r['p50_ms']:.3f} ms "
+                  f"p99 {r['p99_ms']:.3f} ms max {r['max_ms']:.2f} ms | thread CPU p50 {r['cpu_p50_ms']:.3f} "
+                  f"p99 {r['cpu_p99_ms']:.3f} ms | budget p99 <= {BUDGET_P99_MS} ms: "
+                  f"{'OK' if r['p99_ms'] <= BUDGET_P99_MS else 'MISSED'}")  # type: ignore[index]  # fmt: skip
+    if len(clocks) == 2:
+        warm, paced = (res[f"tick_overhead_{c}"]["hold"]["p50_ms"] for c in clocks)  # type: ignore[index]
+        print(f"(the same tick costs {paced / warm:.1f}x more paced at 50 Hz than back to back: between ticks the "
+              "machine evicts its code and data from the caches; see the module docstring)")  # fmt: skip
     if "end_to_end" in res:
         e = res["end_to_end"]
         ch = e["chunks"]  # type: ignore[index]
