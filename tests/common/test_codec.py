@@ -91,3 +91,31 @@ def test_png_is_not_accepted_as_jpeg():
     msg = tensor_pb2.Image(height=4, width=4, encoding=tensor_pb2.Image.JPEG, data=buf.getvalue())
     with pytest.raises(DecodeError, match="not a JPEG"):
         decode_image(msg, "img")
+
+
+def test_raw_frames_decode_as_read_only_views_and_jpeg_maps_decode_in_parallel_alike():
+    from services.common.codec import decode_images, encode_images_into
+
+    rng = np.random.default_rng(0)
+    frames = {f"cam{i}": rng.integers(0, 255, (24, 32, 3), dtype=np.uint8) for i in range(3)}
+    raw = {k: tensor_pb2.Image() for k in frames}
+    encode_images_into(raw, frames, "raw")
+    out = decode_images(raw)
+    assert all(np.array_equal(out[k], frames[k]) and not out[k].flags.writeable for k in frames)
+    jpeg = {k: tensor_pb2.Image() for k in frames}
+    encode_images_into(jpeg, frames, "jpeg")
+    parallel, serial = decode_images(jpeg), decode_images(jpeg, parallel=False)
+    assert list(parallel) == list(frames)
+    assert all(np.array_equal(parallel[k], serial[k]) for k in frames)
+    with pytest.raises(DecodeError, match=r"images\[cam1\]"):
+        encode_images_into(jpeg, {"cam0": frames["cam0"], "cam1": frames["cam1"][..., :2]}, "jpeg")
+
+
+def test_a_request_built_in_place_equals_one_built_by_constructors():
+    from services.common.clients.vla import make_request, synthetic_observation
+    from services.common.proto_gen.dexmode.v1 import vla_pb2
+
+    obs = synthetic_observation(3)
+    req = make_request(obs, seed=7, num_steps=5, image_encoding="raw", robot_id="r1")
+    ref = vla_pb2.InferRequest(observation=obs.to_proto("raw"), seed=7, has_seed=True, num_steps=5, robot_id="r1")
+    assert req == ref

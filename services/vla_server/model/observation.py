@@ -113,7 +113,10 @@ class ModelInputs:
 
 def preprocess_image(frame: np.ndarray, size: int) -> Float[Tensor, "3 s s"]:
     """``[H, W, 3]`` uint8 → ``[3, size, size]`` float in [-1, 1] (resize with pad when not square-sized)."""
-    x = torch.from_numpy(np.ascontiguousarray(frame)).permute(2, 0, 1).float() / 255.0
+    frame = np.ascontiguousarray(frame)
+    if not frame.flags.writeable:  # a zero-copy view of received bytes; torch wants memory it may write
+        frame = frame.copy()
+    x = torch.from_numpy(frame).permute(2, 0, 1).float() / 255.0
     h, w = x.shape[1:]
     if (h, w) != (size, size):
         scale = min(size / h, size / w)
