@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _machine import loopback_wakeup  # benchmarks/ is on sys.path when run as a script
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from services.common.clients.copilot import CopilotClient
 from services.common.types import HandObservation
@@ -110,7 +112,7 @@ def main() -> None:
     if root is not None:
         cmd += ["--checkpoints", str(root)]
     proc = subprocess.Popen(cmd, stderr=subprocess.DEVNULL)
-    ctrl, act = [], []
+    ctrl, act, null = [], [], []
     client = CopilotClient(f"127.0.0.1:{port}")
     client.wait_ready(30)
     _wait_serving(f"127.0.0.1:{port}")
@@ -126,6 +128,11 @@ def main() -> None:
             t0 = time.perf_counter()
             client.act(o)
             act.append(time.perf_counter() - t0)
+        health = health_pb2_grpc.HealthStub(client._channel)
+        for _ in range(args.steps // 2):  # the floor: a null unary (health Check) to the same server
+            t0 = time.perf_counter()
+            health.Check(health_pb2.HealthCheckRequest())
+            null.append(time.perf_counter() - t0)
     proc.send_signal(signal.SIGTERM)
     proc.wait(15)
 
@@ -135,9 +142,15 @@ def main() -> None:
         "core_step": _pct(core),
         "grpc_control_step": _pct(ctrl),
         "grpc_act": _pct(act),
+        "grpc_null_unary": _pct(null),
+        "machine": loopback_wakeup(_free_port()),
         "budget_p99_ms": BUDGET_P99_MS,
     }
     result["within_budget"] = result["grpc_control_step"]["p99_ms"] <= BUDGET_P99_MS
+    result["control_over_null_p50_ms"] = round(
+        result["grpc_control_step"]["p50_ms"] - result["grpc_null_unary"]["p50_ms"],
+        4,  # type: ignore[index]
+    )
     if args.json:
         print(json.dumps(result, indent=2))
     else:

@@ -35,6 +35,7 @@ from typing import Any
 import grpc
 import numpy as np
 import torch
+from _machine import loopback_wakeup  # benchmarks/ is on sys.path when run as a script
 
 from services.common.clients.vla import AsyncVlaClient, VlaClient, synthetic_observation
 from services.vla_server.engine import EngineConfig, VlaEngine
@@ -160,44 +161,6 @@ def latency(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
-def calibrate() -> dict[str, float]:
-    """Loopback TCP round trip between two processes, back to back and after a 50 ms idle gap.
-
-    On a VM a halted vCPU takes a while to wake, and every thread hop of an RPC pays it after an idle gap;
-    this separates what the machine charges from what the server does.
-    """
-    port = _free_port()
-    code = (
-        "import socket,sys\n"
-        f"s=socket.socket();s.setsockopt(socket.SOL_SOCKET,socket.SO_REUSEADDR,1);s.bind(('127.0.0.1',{port}))\n"
-        "s.listen(1);c,_=s.accept();c.setsockopt(socket.IPPROTO_TCP,socket.TCP_NODELAY,1)\n"
-        "while True:\n d=c.recv(65536)\n if not d: break\n if d.endswith(b'!'): c.sendall(b'y')\n"
-    )
-    proc = subprocess.Popen([sys.executable, "-c", code])
-    try:
-        for _ in range(100):
-            try:
-                sock = socket.create_connection(("127.0.0.1", port))
-                break
-            except OSError:
-                time.sleep(0.05)
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        res: dict[str, float] = {}
-        for label, gap in (("tcp_rtt_back_to_back_us", 0.0), ("tcp_rtt_after_50ms_idle_us", 0.05)):
-            rtts = []
-            for _ in range(40):
-                time.sleep(gap)
-                t0 = time.perf_counter()
-                sock.sendall(b"x" * 999 + b"!")
-                sock.recv(1)
-                rtts.append(1e6 * (time.perf_counter() - t0))
-            res[label] = _pct(rtts, 50)
-        sock.close()
-    finally:
-        proc.wait(5)
-    return res
-
-
 async def _closed_loop(target: str, n: int, seconds: float) -> tuple[float, list[float]]:
     """``n`` clients each sending the next request as soon as the last one answers."""
     obs = [synthetic_observation(i) for i in range(n)]
@@ -270,7 +233,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    cal = calibrate()
+    cal = loopback_wakeup(_free_port())
     lat = latency(args)
     import os
 
