@@ -31,6 +31,9 @@ class SafetyReport:
     reason: str = ""
 
 
+_OK = SafetyReport()
+
+
 class SafetyLayer:
     """Clamp ``[63]`` joint targets into the limits and the per-tick delta of the last command.
 
@@ -46,7 +49,7 @@ class SafetyLayer:
 
     def hold(self, last_sent: np.ndarray) -> np.ndarray:
         """The hold command: the last command sent, kept inside the position limits."""
-        return np.clip(np.asarray(last_sent, dtype=np.float32), self._lo, self._hi)
+        return np.minimum(np.maximum(np.asarray(last_sent, dtype=np.float32), self._lo), self._hi)
 
     def apply(self, target: np.ndarray, last_sent: np.ndarray) -> tuple[np.ndarray, SafetyReport]:
         """Return the ``[63]`` command to send and what was changed.
@@ -59,8 +62,12 @@ class SafetyLayer:
         if target.shape != (emb.STATE_DIM,) or not np.isfinite(target).all():
             return self.hold(last_sent), SafetyReport(held=True, reason="non-finite or malformed command")
         last = np.asarray(last_sent, dtype=np.float32)
-        stepped = np.clip(target, last - self._d, last + self._d)
-        sent = np.clip(stepped, self._lo, self._hi)
+        # minimum/maximum rather than np.clip: the same clamps without clip's Python-level dispatch, on the loop
+        # thread every tick.
+        stepped = np.minimum(np.maximum(target, last - self._d), last + self._d)
+        sent = np.minimum(np.maximum(stepped, self._lo), self._hi)
         n_delta = int(np.count_nonzero(stepped != target))
         n_pos = int(np.count_nonzero(sent != stepped))
+        if n_delta == 0 and n_pos == 0:
+            return sent, _OK
         return sent, SafetyReport(clipped_position=n_pos, clipped_delta=n_delta)

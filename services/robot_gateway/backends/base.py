@@ -13,7 +13,10 @@ from services.common.errors import ValidationError
 
 
 def _frozen(name: str, value: object, dim: int) -> np.ndarray:
-    arr = np.array(value, dtype=np.float32, copy=True).reshape(-1)
+    if isinstance(value, np.ndarray) and value.dtype == np.float32 and value.shape == (dim,):
+        arr = value.copy()  # the common case, on the loop thread every tick
+    else:
+        arr = np.array(value, dtype=np.float32, copy=True).reshape(-1)
     if arr.shape != (dim,):
         raise ValidationError(name, f"expected shape [{dim}], got {list(arr.shape)}")
     arr.flags.writeable = False
