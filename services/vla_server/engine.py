@@ -38,6 +38,7 @@ from services.common.clients.vla import VlaMetadata, synthetic_observation
 from services.common.errors import UnavailableError, ValidationError
 from services.common.types import ActionChunk, Observation
 from services.vla_server.normalize import NormStats
+from services.vla_server.rtc import ChunkPrefix, batch_prefixes
 
 log = logging.getLogger(__name__)
 
@@ -114,6 +115,7 @@ class _Pending:
     num_steps: int
     deadline: float | None  # time.monotonic() seconds
     t_enqueue: float
+    prefix: ChunkPrefix | None = None
     future: asyncio.Future[InferResult] | None = None
     result: InferResult | None = field(default=None, repr=False)
     error: Exception | None = None
@@ -275,15 +277,30 @@ class VlaEngine:
             )
         return num_steps
 
-    def _pending(self, obs: Observation, seed: int | None, num_steps: int, deadline: float | None) -> _Pending:
+    def _pending(
+        self,
+        obs: Observation,
+        seed: int | None,
+        num_steps: int,
+        deadline: float | None,
+        prefix: ChunkPrefix | None = None,
+    ) -> _Pending:
         obs = self.validate(obs)
         seed = secrets.randbits(63) if seed is None else int(seed)
         if not 0 <= seed < 1 << 64:
             raise ValidationError("seed", f"expected 0..2^64-1, got {seed}")
-        return _Pending(obs, seed, self._num_steps(num_steps), deadline, time.monotonic())
+        if prefix is not None and len(prefix.tail) > self.horizon:
+            raise ValidationError("previous_tail", f"{len(prefix.tail)} steps exceed the horizon {self.horizon}")
+        return _Pending(obs, seed, self._num_steps(num_steps), deadline, time.monotonic(), prefix)
 
     async def submit(
-        self, obs: Observation, *, seed: int | None = None, num_steps: int = 0, deadline: float | None = None
+        self,
+        obs: Observation,
+        *,
+        seed: int | None = None,
+        num_steps: int = 0,
+        deadline: float | None = None,
+        prefix: ChunkPrefix | None = None,
     ) -> InferResult:
         """Queue one request and wait for its chunk and timing.
 
@@ -292,13 +309,15 @@ class VlaEngine:
             seed: noise seed (same seed → same chunk); None draws a fresh one.
             num_steps: Euler steps, 0 = default.
             deadline: ``time.monotonic()`` after which the answer is useless; dropped before compute.
+            prefix: real-time chunking: the previous chunk's unexecuted tail and the expected delay
+                (:mod:`services.vla_server.rtc`); the new chunk starts on it.
 
         Raises:
             ValidationError: bad input, naming the field.
             TimeoutError: the deadline passed before the request reached the model.
             UnavailableError: the engine is not running or its queue is full.
         """
-        item = self._pending(obs, seed, num_steps, deadline)
+        item = self._pending(obs, seed, num_steps, deadline, prefix)
         if deadline is not None and deadline <= item.t_enqueue:
             DROPPED.labels("deadline").inc()
             raise TimeoutError("deadline already passed on arrival")
@@ -313,10 +332,16 @@ class VlaEngine:
         return await item.future
 
     async def infer(
-        self, obs: Observation, *, seed: int | None = None, num_steps: int = 0, deadline: float | None = None
+        self,
+        obs: Observation,
+        *,
+        seed: int | None = None,
+        num_steps: int = 0,
+        deadline: float | None = None,
+        prefix: ChunkPrefix | None = None,
     ) -> ActionChunk:
         """The action chunk for ``obs`` (see :meth:`submit`)."""
-        return (await self.submit(obs, seed=seed, num_steps=num_steps, deadline=deadline)).chunk
+        return (await self.submit(obs, seed=seed, num_steps=num_steps, deadline=deadline, prefix=prefix)).chunk
 
     def infer_blocking(self, obs: Observation, *, seed: int | None = None, num_steps: int = 0) -> ActionChunk:
         """One request alone, bypassing the queue (a batch of one on the engine's worker thread)."""
@@ -417,7 +442,11 @@ class VlaEngine:
         return torch.randn(self.horizon, emb.ACTION_DIM, generator=gen, dtype=torch.float32)
 
     def _sample(
-        self, obs: Sequence[Observation], seeds: Sequence[int], num_steps: int
+        self,
+        obs: Sequence[Observation],
+        seeds: Sequence[int],
+        num_steps: int,
+        prefixes: Sequence[ChunkPrefix | None] = (),
     ) -> tuple[np.ndarray, np.ndarray]:
         """Run the model on one batch; returns actions ``[B, H, 64]`` float32 and expert counts ``[B, E]``."""
         from services.vla_server.model import ModelInputs
@@ -427,7 +456,12 @@ class VlaEngine:
             if self.norm is not None:  # the units the model was trained in (training/demo_checkpoint.py)
                 inputs = dataclasses.replace(inputs, **{k: self._normalize(k, getattr(inputs, k)) for k in _SENSORS})
             noise = torch.stack([self.noise(s) for s in seeds]).to(self.device)
-            out = self.model.sample_actions(inputs, noise=noise, num_steps=num_steps, return_aux=True)
+            rtc: dict[str, torch.Tensor] = {}
+            if any(p is not None for p in prefixes):
+                tails, weights = batch_prefixes(prefixes, self.horizon, self.norm)
+                rtc = {"prefix": torch.from_numpy(tails).to(self.device), "prefix_weight": torch.from_numpy(weights)}
+                rtc["prefix_weight"] = rtc["prefix_weight"].to(self.device)
+            out = self.model.sample_actions(inputs, noise=noise, num_steps=num_steps, return_aux=True, **rtc)
             actions, counts = out if isinstance(out, tuple) else (out, None)
             actions_np = actions.detach().float().cpu().numpy()
             if self.norm is not None:
@@ -443,7 +477,9 @@ class VlaEngine:
 
     def _compute(self, items: list[_Pending]) -> None:
         t0 = time.monotonic()
-        actions, counts = self._sample([i.obs for i in items], [i.seed for i in items], items[0].num_steps)
+        actions, counts = self._sample(
+            [i.obs for i in items], [i.seed for i in items], items[0].num_steps, [i.prefix for i in items]
+        )
         t1 = time.monotonic()
         with self._lock:
             self.model_calls += 1

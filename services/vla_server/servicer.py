@@ -11,11 +11,13 @@ import time
 
 import grpc
 
-from services.common.codec import codec_pool, decode_image, encode_tensor
+from services.common import embodiment as emb
+from services.common.codec import codec_pool, decode_image, decode_tensor, encode_tensor
 from services.common.errors import ValidationError
 from services.common.proto_gen.dexmode.v1 import tensor_pb2, vla_pb2, vla_pb2_grpc
 from services.common.types import Observation
 from services.vla_server.engine import VlaEngine
+from services.vla_server.rtc import parse_prefix
 
 DEFAULT_MAX_REQUEST_BYTES = 8 << 20
 """3 raw 224² frames are ~450 KiB; anything near this limit is a client bug, answered INVALID_ARGUMENT."""
@@ -56,8 +58,17 @@ class VlaServicer(vla_pb2_grpc.VlaServiceServicer):
         obs = await self._observation(request.observation)
         remaining = context.time_remaining()
         deadline = None if remaining is None else t0 + remaining
+        tail = (
+            decode_tensor(request.previous_tail, "previous_tail", shape=(None, emb.ACTION_DIM), finite=True)
+            if request.HasField("previous_tail")
+            else None
+        )
         result = await self.engine.submit(
-            obs, seed=request.seed if request.has_seed else None, num_steps=request.num_steps, deadline=deadline
+            obs,
+            seed=request.seed if request.has_seed else None,
+            num_steps=request.num_steps,
+            deadline=deadline,
+            prefix=parse_prefix(tail, request.expected_delay_steps, self.engine.horizon),
         )
         t = result.timing
         return vla_pb2.InferResponse(

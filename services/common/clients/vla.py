@@ -20,7 +20,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import grpc
+import numpy as np
 
+from services.common.codec import encode_tensor
 from services.common.proto_gen.dexmode.v1 import vla_pb2, vla_pb2_grpc
 from services.common.types import ActionChunk, Observation
 
@@ -114,11 +116,31 @@ class VlaMetadata:
 
 
 def make_request(
-    obs: Observation, *, seed: int | None, num_steps: int, image_encoding: str, robot_id: str
+    obs: Observation,
+    *,
+    seed: int | None,
+    num_steps: int,
+    image_encoding: str,
+    robot_id: str,
+    previous_tail: np.ndarray | None = None,
+    expected_delay_steps: int = 0,
 ) -> vla_pb2.InferRequest:
-    """The ``InferRequest`` for one observation (``seed=None``: the server picks the noise)."""
-    req = vla_pb2.InferRequest(seed=seed or 0, has_seed=seed is not None, num_steps=num_steps, robot_id=robot_id)
+    """The ``InferRequest`` for one observation (``seed=None``: the server picks the noise).
+
+    Real-time chunking: ``previous_tail`` ``[k, 64]`` is what the robot still has of the previous chunk from
+    ``obs.step`` on, and ``expected_delay_steps`` how many of those ticks pass before the answer arrives; the
+    new chunk then equals the tail over the delay and blends into it after.
+    """
+    req = vla_pb2.InferRequest(
+        seed=seed or 0,
+        has_seed=seed is not None,
+        num_steps=num_steps,
+        robot_id=robot_id,
+        expected_delay_steps=expected_delay_steps,
+    )
     obs.fill_proto(req.observation, image_encoding)  # in place: a constructor argument would be copied whole
+    if previous_tail is not None:
+        req.previous_tail.CopyFrom(encode_tensor(np.asarray(previous_tail, dtype=np.float32)))
     return req
 
 
@@ -148,9 +170,17 @@ class _Base:
         self._channel = type(self)._make_channel(self.target, options=channel_options(max_message_bytes))
         self._stub = vla_pb2_grpc.VlaServiceStub(self._channel)
 
-    def _request(self, obs: Observation, seed: int | None, num_steps: int) -> vla_pb2.InferRequest:
+    def _request(
+        self, obs: Observation, seed: int | None, num_steps: int, tail: Any = None, delay: int = 0
+    ) -> vla_pb2.InferRequest:
         return make_request(
-            obs, seed=seed, num_steps=num_steps, image_encoding=self.image_encoding, robot_id=self.robot_id
+            obs,
+            seed=seed,
+            num_steps=num_steps,
+            image_encoding=self.image_encoding,
+            robot_id=self.robot_id,
+            previous_tail=tail,
+            expected_delay_steps=delay,
         )
 
     def _should_retry(self, err: grpc.RpcError, attempt: int, deadline: float) -> float | None:
@@ -191,10 +221,18 @@ class VlaClient(_Base):
         return self._call(self._stub.Infer, request, timeout)
 
     def infer(
-        self, obs: Observation, *, seed: int | None = None, num_steps: int = 0, timeout: float | None = None
+        self,
+        obs: Observation,
+        *,
+        seed: int | None = None,
+        num_steps: int = 0,
+        timeout: float | None = None,
+        previous_tail: Any = None,
+        expected_delay_steps: int = 0,
     ) -> ActionChunk:
-        """The action chunk for ``obs``; the same ``seed`` gives the same chunk."""
-        return ActionChunk.from_proto(self.infer_proto(self._request(obs, seed, num_steps), timeout))
+        """The action chunk for ``obs``; the same ``seed`` gives the same chunk (RTC: see :func:`make_request`)."""
+        req = self._request(obs, seed, num_steps, previous_tail, expected_delay_steps)
+        return ActionChunk.from_proto(self.infer_proto(req, timeout))
 
     def metadata(self, timeout: float | None = None) -> VlaMetadata:
         return VlaMetadata.from_proto(self._call(self._stub.GetMetadata, vla_pb2.GetMetadataRequest(), timeout))
@@ -235,9 +273,17 @@ class AsyncVlaClient(_Base):
         return await self._call(self._stub.Infer, request, timeout)
 
     async def infer(
-        self, obs: Observation, *, seed: int | None = None, num_steps: int = 0, timeout: float | None = None
+        self,
+        obs: Observation,
+        *,
+        seed: int | None = None,
+        num_steps: int = 0,
+        timeout: float | None = None,
+        previous_tail: Any = None,
+        expected_delay_steps: int = 0,
     ) -> ActionChunk:
-        return ActionChunk.from_proto(await self.infer_proto(self._request(obs, seed, num_steps), timeout))
+        req = self._request(obs, seed, num_steps, previous_tail, expected_delay_steps)
+        return ActionChunk.from_proto(await self.infer_proto(req, timeout))
 
     async def metadata(self, timeout: float | None = None) -> VlaMetadata:
         return VlaMetadata.from_proto(await self._call(self._stub.GetMetadata, vla_pb2.GetMetadataRequest(), timeout))
@@ -258,7 +304,6 @@ def synthetic_observation(seed: int = 0, prompt: str = "pick up the cube", image
     Frames are camera-like (a random colour gradient plus sensor noise), so JPEG sizes and codec times
     resemble real ones; joints and sensors are small random values. The same seed gives the same frames.
     """
-    import numpy as np
 
     from services.common import embodiment as emb
 

@@ -218,6 +218,8 @@ class ModeVLA(nn.Module):
         num_steps: int = 10,
         return_aux: bool = False,
         use_cache: bool = True,
+        prefix: Float[Tensor, "b h a"] | None = None,
+        prefix_weight: Float[Tensor, "b h"] | None = None,
     ) -> Tensor | tuple[Tensor, Tensor]:
         """Integrate t = 1 → 0 with ``num_steps`` Euler steps; ``[b, H, 64]`` float32.
 
@@ -225,11 +227,19 @@ class ModeVLA(nn.Module):
         so a batched call equals the single calls. With ``return_aux`` also returns per-request expert
         token counts ``[b, E]`` summed over the denoising steps. ``use_cache=False`` recomputes the
         prefix every step (the reference path for tests and benchmarks).
+
+        Real-time chunking by inpainting: with ``prefix`` (actions the robot will still execute, in model
+        units) and ``prefix_weight`` ``w ∈ [0, 1]`` per step, after every Euler step the sample is pulled
+        toward the prefix's point on the same noise path, ``x ← w·(t·ε + (1 − t)·prefix) + (1 − w)·x``. At
+        t = 0 the steps with ``w = 1`` equal the prefix exactly and the rest is denoised around them;
+        ``w = 0`` (the default) leaves a request untouched, bit for bit.
         """
         cfg = self.config
         b = inputs.batch_size
         shape = (b, cfg.action_horizon, cfg.action_dim)
         x = torch.randn(shape, device=inputs.state.device) if noise is None else noise.float().clone()
+        eps = x.clone() if prefix is not None else None
+        w = None if prefix_weight is None else prefix_weight.float()[..., None]
         counts = torch.zeros(b, cfg.mode.num_experts, dtype=torch.int64, device=x.device)
         cache = self.prefill(inputs) if use_cache else None
         dt = -1.0 / num_steps
@@ -240,6 +250,9 @@ class ModeVLA(nn.Module):
             else:
                 v, stats = self.forward_velocity(inputs, x, t)
             x = x + dt * v
+            if prefix is not None and eps is not None and w is not None:
+                t_next = 0.0 if k == num_steps - 1 else 1.0 + (k + 1) * dt
+                x = w * (t_next * eps + (1.0 - t_next) * prefix.float()) + (1.0 - w) * x
             if stats is not None:
                 counts += stats.counts
         if cfg.no_copilot:
