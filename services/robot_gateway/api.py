@@ -33,6 +33,7 @@ class PolicyOptions(BaseModel):
     temporal_ensemble: bool = False
     trigger_release_ticks: int = Field(default=10, ge=1, le=10_000)
     num_steps: int = Field(default=0, ge=0, le=100)
+    real_time_chunking: bool = False
 
 
 class EpisodeCreate(BaseModel):

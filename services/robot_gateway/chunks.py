@@ -74,6 +74,16 @@ class ChunkBuffer:
         c = self.newest
         return 0 if c is None else max(0, c.end - max(step, c.start))
 
+    def tail(self, step: int) -> np.ndarray | None:
+        """``[k, 64]``: what the newest chunk still holds for ticks ``step, step + 1, ...`` (None when nothing).
+
+        This is the ``previous_tail`` of a real-time-chunking request for an observation taken at ``step``.
+        """
+        c = self.newest
+        if c is None or self.remaining(step) == 0:
+            return None
+        return c.actions[max(step, c.start) - c.start :]
+
     def action_for(self, step: int) -> np.ndarray | None:
         """The ``[64]`` action for tick ``step``, or None when no chunk covers it."""
         live = [c for c in reversed(self._chunks) if c.covers(step)]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Iterator
+from typing import Any
 
 from services.common.types import ActionChunk, HandCommand, HandObservation, Observation
 from services.robot_gateway.config import EpisodeSpec, GatewayConfig
@@ -25,9 +26,9 @@ def vla_infer_factory(cfg: GatewayConfig) -> tuple[MakeInfer, Callable[[], None]
     client = VlaClient(cfg.vla_target, timeout=cfg.vla_deadline_s, retry=RetryPolicy(attempts=1), robot_id=cfg.robot_id)
 
     def make(spec: EpisodeSpec) -> InferFn:
-        def infer(obs: Observation) -> ActionChunk:
+        def infer(obs: Observation, **rtc: Any) -> ActionChunk:
             seed = (spec.seed * 1_000_003 + obs.step) % (1 << 63)
-            return client.infer(obs, seed=seed, num_steps=spec.num_steps)
+            return client.infer(obs, seed=seed, num_steps=spec.num_steps, **rtc)
 
         return infer
 

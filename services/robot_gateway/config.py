@@ -68,6 +68,8 @@ class EpisodeSpec:
         trigger_release_ticks: ticks in a row with ``c <= 0.5`` before an engaged copilot hand goes back
             to the VLA (engaging stays immediate at ``c > 0.5``).
         num_steps: Euler steps for the VLA sampler (0 = server default).
+        real_time_chunking: send each request with the unexecuted tail of the current chunk and the expected
+            delay, so the next chunk continues the motion instead of jumping (DESIGN §3).
     """
 
     task: str
@@ -82,6 +84,7 @@ class EpisodeSpec:
     temporal_ensemble: bool = False
     trigger_release_ticks: int = 10
     num_steps: int = 0
+    real_time_chunking: bool = False
 
     def __post_init__(self) -> None:
         spec = task_spec(self.task)

@@ -66,6 +66,7 @@ class ControlLoop:
             self.scheduler = ChunkScheduler(
                 deps.infer, spec.chunk_threshold, self.dt, lockstep=clock.mode == "lockstep",
                 fixed_latency_ticks=clock.lockstep_latency_ticks or cfg.lockstep_latency_ticks,
+                real_time_chunking=spec.real_time_chunking,
             )  # fmt: skip
         self.pacer = Pacer(self.dt, paced=clock.mode != "lockstep")
         self.stats = LoopStats()
@@ -242,7 +243,7 @@ class ControlLoop:
             return new
         self._capture = None
         obs = Observation(images, self.spec.instruction, first.qpos, first.force, first.tactile, first_step, first.time)
-        sch.submit(obs, first_step)
+        sch.submit(obs, first_step, self.buffer.tail(first_step))
         if sch.lockstep:  # lockstep: wait for the answer now, it is placed `latency` ticks ahead
             for kind, fields in sch.poll(step, self.buffer):
                 self.emit(kind, **fields)

@@ -20,8 +20,9 @@ from typing import Any
 from services.common.types import ActionChunk, Observation
 from services.robot_gateway.chunks import ChunkBuffer
 
-InferFn = Callable[[Observation], ActionChunk]
-"""Observation in, chunk out; raises on any failure (dead server, deadline, bad answer)."""
+InferFn = Callable[..., ActionChunk]
+"""``infer(obs)`` → chunk; with real-time chunking ``infer(obs, previous_tail=..., expected_delay_steps=...)``.
+Raises on any failure (dead server, deadline, bad answer)."""
 
 
 @dataclass
@@ -60,6 +61,8 @@ class ChunkScheduler:
         lockstep: block the loop on each request and place the chunk ``latency ticks`` later.
         fixed_latency_ticks: in lockstep, use this latency instead of the measured one.
         retry_s: back-off after a failed request, doubling up to ``max_retry_s``.
+        real_time_chunking: send the unexecuted tail of the newest chunk and the expected delay in ticks with
+            each request, so the next chunk starts on what the robot is doing (:mod:`services.vla_server.rtc`).
     """
 
     def __init__(
@@ -72,6 +75,7 @@ class ChunkScheduler:
         retry_s: float = 0.1,
         max_retry_s: float = 1.0,
         lockstep_timeout_s: float = 30.0,
+        real_time_chunking: bool = False,
     ) -> None:
         self._infer = infer
         self.threshold, self.dt, self.lockstep = threshold, dt, lockstep
@@ -79,7 +83,8 @@ class ChunkScheduler:
         self._retry0, self._retry_max, self._lock_timeout = retry_s, max_retry_s, lockstep_timeout_s
         self._retry = retry_s
         self._next_try = 0.0
-        self._requests: queue.Queue[tuple[Observation, int] | None] = queue.Queue(maxsize=1)
+        self.real_time_chunking = real_time_chunking
+        self._requests: queue.Queue[tuple[Observation, int, dict[str, Any]] | None] = queue.Queue(maxsize=1)
         self._results: queue.Queue[_Result] = queue.Queue()
         self._in_flight = False
         self.alive = True
@@ -101,11 +106,26 @@ class ChunkScheduler:
             return False
         return buffer.remaining(step) < self.threshold
 
-    def submit(self, obs: Observation, step: int) -> None:
-        """Hand ``obs`` (taken at tick ``step``) to the worker; never blocks in real time."""
+    def submit(self, obs: Observation, step: int, tail: Any = None) -> None:
+        """Hand ``obs`` (taken at tick ``step``) to the worker; never blocks in real time.
+
+        ``tail`` (``ChunkBuffer.tail(step)``) goes with the request when real-time chunking is on.
+        """
         self._in_flight = True
         self.stats.requests += 1
-        self._requests.put((obs, step))
+        rtc: dict[str, Any] = {}
+        if self.real_time_chunking and tail is not None and len(tail):
+            rtc = {"previous_tail": tail, "expected_delay_steps": min(len(tail), self.expected_delay_ticks())}
+        self._requests.put((obs, step, rtc))
+
+    def expected_delay_ticks(self) -> int:
+        """Ticks a request is expected to take: the fixed lockstep latency, else the median of recent ones."""
+        if self.lockstep and self.fixed_latency_ticks is not None:
+            return max(1, self.fixed_latency_ticks)
+        if not self.stats.latencies_ms:
+            return 1
+        recent = sorted(self.stats.latencies_ms)[len(self.stats.latencies_ms) // 2]
+        return max(1, math.ceil(recent / 1e3 / self.dt))
 
     def poll(self, step: int, buffer: ChunkBuffer) -> list[tuple[str, dict[str, Any]]]:
         """Place arrived chunks into ``buffer``; return ``(kind, fields)`` events for the log."""
@@ -157,10 +177,10 @@ class ChunkScheduler:
             item = self._requests.get()
             if item is None:
                 return
-            obs, step = item
+            obs, step, rtc = item
             t0 = time.perf_counter()
             try:
-                chunk: ActionChunk | None = self._infer(obs)
+                chunk: ActionChunk | None = self._infer(obs, **rtc)
                 err = ""
             except Exception as exc:  # any failure degrades to hold; the loop logs it
                 chunk, err = None, describe(exc)

@@ -343,9 +343,11 @@ class VlaEngine:
         """The action chunk for ``obs`` (see :meth:`submit`)."""
         return (await self.submit(obs, seed=seed, num_steps=num_steps, deadline=deadline, prefix=prefix)).chunk
 
-    def infer_blocking(self, obs: Observation, *, seed: int | None = None, num_steps: int = 0) -> ActionChunk:
+    def infer_blocking(
+        self, obs: Observation, *, seed: int | None = None, num_steps: int = 0, prefix: ChunkPrefix | None = None
+    ) -> ActionChunk:
         """One request alone, bypassing the queue (a batch of one on the engine's worker thread)."""
-        item = self._pending(obs, seed, num_steps, None)
+        item = self._pending(obs, seed, num_steps, None, prefix)
         self._executor.submit(self._compute, [item]).result()
         if item.error is not None:
             raise item.error

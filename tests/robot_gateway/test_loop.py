@@ -152,3 +152,48 @@ def test_temporal_ensembling_runs_and_blends(policy: ScriptedPolicy) -> None:
     loop, _, sink = run_loop(spec(max_steps=80, chunk_threshold=45, temporal_ensemble=True), policy)
     assert loop.join(10) and loop.status == "completed"
     assert {f.hand_sources for f in list(sink.frames)[10:]} == {("vla", "vla")}
+
+
+def test_real_time_chunking_sends_the_tail_and_the_next_chunk_continues_it() -> None:
+    """A real tiny VLA in-process: with RTC each new chunk starts where the old one was at the switch tick."""
+    import torch
+
+    from services.vla_server.engine import EngineConfig, VlaEngine
+    from services.vla_server.rtc import parse_prefix
+
+    torch.set_num_threads(1)
+    engine = VlaEngine.load("tiny", config=EngineConfig(warmup=False))
+    sent: list[dict] = []
+    chunks: dict[int, np.ndarray] = {}
+
+    def infer(obs, **rtc):  # type: ignore[no-untyped-def]
+        sent.append({"step": obs.step, **rtc})
+        prefix = parse_prefix(rtc.get("previous_tail"), rtc.get("expected_delay_steps", 0), engine.horizon)
+        chunk = engine.infer_blocking(obs, seed=obs.step, num_steps=4, prefix=prefix)
+        chunks[obs.step] = chunk.actions
+        return chunk
+
+    gaps = {}
+    for rtc_on in (False, True):
+        sent.clear()
+        chunks.clear()
+        loop, _, sink = run_loop(
+            spec(max_steps=160, chunk_threshold=20, real_time_chunking=rtc_on), infer, clock="lockstep", latency_ticks=4
+        )
+        assert loop.join(120) and loop.status == "completed"
+        placed = [(f["obs_step"], f["arrival"]) for k, _, f in sink.events if k == "chunk"]
+        assert len(placed) >= 3
+        # at each switch tick: the new chunk's action vs the action the old chunk had planned for that tick
+        gaps[rtc_on] = float(np.mean([
+            np.abs(chunks[new][a - new, :63] - chunks[old][a - old, :63]).mean()
+            for (old, _), (new, a) in zip(placed, placed[1:], strict=False)
+        ]))  # fmt: skip
+        if rtc_on:
+            with_tail = [s for s in sent if "previous_tail" in s]
+            assert len(with_tail) == len(sent) - 1 and all(s["expected_delay_steps"] == 4 for s in with_tail)
+            first = placed[0][0]
+            for s in with_tail[:1]:  # the old chunk from the new observation's tick on
+                np.testing.assert_array_equal(s["previous_tail"], chunks[first][s["step"] - first :])
+        else:
+            assert all("previous_tail" not in s for s in sent)
+    assert gaps[True] < 0.2 * gaps[False], gaps
