@@ -11,7 +11,8 @@
    pacer spins instead of sleeping (measured: 0.068 vs 0.35 ms p50, one thread, memory sink), and
    re-running part of the tick during the spin halves it: what is lost between ticks is the cache
    contents, not the CPU. A dedicated core (isolcpus, as a robot host would give the loop) is the
-   setting the budget is meant for.
+   setting the budget is meant for. Back to back, the episode log's encoder thread takes the GIL
+   between ticks that no longer have a sleep between them, so lockstep is judged on thread CPU time.
 2. End to end: the ``mujoco`` backend in real time with a ``tiny`` VLA server process over gRPC
    (random weights: the figure is the loop, not the policy): tick rate, overruns, chunk latency.
 """
@@ -82,7 +83,8 @@ def tick_overhead(ticks: int, clock: str) -> dict[str, object]:
                      "cpu_p99_ms": _pct(st.tick_cpu_s, 99), "ticks_per_s": round(loop.step / wall, 1),
                      "overruns": st.overruns}  # fmt: skip
     out["budget_p99_ms"] = BUDGET_P99_MS
-    out["within_budget"] = all(out[k]["p99_ms"] <= BUDGET_P99_MS for k in ("hold", "chunks"))  # type: ignore[index]
+    key = "cpu_p99_ms" if clock == "lockstep" else "p99_ms"  # back to back, wall p99 counts the log thread's turns
+    out["within_budget"] = all(out[k][key] <= BUDGET_P99_MS for k in ("hold", "chunks"))  # type: ignore[index]
     return out
 
 
@@ -160,10 +162,12 @@ def main() -> None:
         to = res[f"tick_overhead_{c}"]
         for name in ("hold", "chunks"):
             r = to[name]  # type: ignore[index]
+            verdict = "OK" if r["p99_ms"] <= BUDGET_P99_MS else "MISSED"
+            if c == "lockstep":  # back to back the log thread wants the GIL every tick: wall p99 counts its turns
+                verdict = f"(judged on thread CPU: {'OK' if r['cpu_p99_ms'] <= BUDGET_P99_MS else 'MISSED'})"
             print(f"tick overhead [{name:6s}] null backend, {c:8s}, {r['sink']} log: wall p50 {r['p50_ms']:.3f} ms "
                   f"p99 {r['p99_ms']:.3f} ms max {r['max_ms']:.2f} ms | thread CPU p50 {r['cpu_p50_ms']:.3f} "
-                  f"p99 {r['cpu_p99_ms']:.3f} ms | budget p99 <= {BUDGET_P99_MS} ms: "
-                  f"{'OK' if r['p99_ms'] <= BUDGET_P99_MS else 'MISSED'}")  # type: ignore[index]  # fmt: skip
+                  f"p99 {r['cpu_p99_ms']:.3f} ms | budget p99 <= {BUDGET_P99_MS} ms: {verdict}")  # type: ignore[index]  # fmt: skip
     if len(clocks) == 2:
         warm, paced = (res[f"tick_overhead_{c}"]["hold"]["p50_ms"] for c in clocks)  # type: ignore[index]
         print(f"(the same tick costs {paced / warm:.1f}x more paced at 50 Hz than back to back: between ticks the "
