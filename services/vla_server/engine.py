@@ -10,7 +10,7 @@ and so can any Python code in-process:
     async with engine:                                   # warm-up, then the batch loop runs
         chunk = await engine.infer(observation, seed=7)  # ActionChunk [50, 64]
 
-Batching follows Triton / Ray Serve: a batch closes at ``max_batch`` requests or
+Batching follows Triton / Ray Serve (``batching.py``): a batch closes at ``max_batch`` requests or
 ``max_queue_delay_ms`` after its first request arrived, whichever comes first. Every request
 brings its own noise (drawn from its own seed), so a batched answer equals the answer the same
 request gets alone. Requests whose deadline passed while queued are dropped before compute.
@@ -26,7 +26,7 @@ import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -37,6 +37,7 @@ from services.common import embodiment as emb
 from services.common.clients.vla import VlaMetadata, synthetic_observation
 from services.common.errors import UnavailableError, ValidationError
 from services.common.types import ActionChunk, Observation
+from services.vla_server.batching import DynamicBatcher, Pending
 from services.vla_server.normalize import NormStats
 from services.vla_server.rtc import ChunkPrefix, batch_prefixes
 
@@ -108,19 +109,6 @@ class InferResult:
     timing: Timing
 
 
-@dataclass
-class _Pending:
-    obs: Observation
-    seed: int
-    num_steps: int
-    deadline: float | None  # time.monotonic() seconds
-    t_enqueue: float
-    prefix: ChunkPrefix | None = None
-    future: asyncio.Future[InferResult] | None = None
-    result: InferResult | None = field(default=None, repr=False)
-    error: Exception | None = None
-
-
 class VlaEngine:
     """Validates, queues, batches and samples MoDE-VLA action chunks on one device.
 
@@ -159,7 +147,7 @@ class VlaEngine:
         self.ready = False
         self._lock = threading.Lock()
         self._worker: ThreadPoolExecutor | None = None
-        self._queue: asyncio.Queue[_Pending | None] | None = None
+        self._queue: asyncio.Queue[Pending | None] | None = None
         self._loop_task: asyncio.Task[None] | None = None
         self._accepting = False
 
@@ -284,14 +272,14 @@ class VlaEngine:
         num_steps: int,
         deadline: float | None,
         prefix: ChunkPrefix | None = None,
-    ) -> _Pending:
+    ) -> Pending:
         obs = self.validate(obs)
         seed = secrets.randbits(63) if seed is None else int(seed)
         if not 0 <= seed < 1 << 64:
             raise ValidationError("seed", f"expected 0..2^64-1, got {seed}")
         if prefix is not None and len(prefix.tail) > self.horizon:
             raise ValidationError("previous_tail", f"{len(prefix.tail)} steps exceed the horizon {self.horizon}")
-        return _Pending(obs, seed, self._num_steps(num_steps), deadline, time.monotonic(), prefix)
+        return Pending(obs, seed, self._num_steps(num_steps), deadline, time.monotonic(), prefix)
 
     async def submit(
         self,
@@ -358,83 +346,11 @@ class VlaEngine:
 
     async def _batch_loop(self) -> None:
         assert self._queue is not None
-        queue, loop = self._queue, asyncio.get_running_loop()
-        stopping = False
-        while not stopping:
-            first = await queue.get()
-            if first is None:
-                break
-            batch = [first]
-            close_at = first.t_enqueue + self.config.max_queue_delay_ms / 1e3
-            while len(batch) < self.config.max_batch:
-                wait = close_at - time.monotonic()
-                try:
-                    nxt = queue.get_nowait() if wait <= 0 else await asyncio.wait_for(queue.get(), wait)
-                except (asyncio.QueueEmpty, TimeoutError):
-                    break
-                if nxt is None:
-                    stopping = True
-                    break
-                batch.append(nxt)
-            QUEUE_DEPTH.dec(len(batch))
-            try:
-                await self._run_batch(batch, loop)
-            except Exception as exc:  # never let one bad batch kill the loop that every request waits on
-                log.exception("batch failed")
-                for item in batch:
-                    if item.future is not None and not item.future.done():
-                        item.future.set_exception(exc)
+        batcher = DynamicBatcher(self.config.max_batch, self.config.max_queue_delay_ms / 1e3, self._compute_on_worker)
+        await batcher.run(self._queue, on_batch=lambda n: QUEUE_DEPTH.dec(n), on_drop=lambda r: DROPPED.labels(r).inc())
 
-    async def _run_batch(self, batch: list[_Pending], loop: asyncio.AbstractEventLoop) -> None:
-        now = time.monotonic()
-        live: list[_Pending] = []
-        for item in batch:
-            assert item.future is not None
-            if item.future.done():  # the caller went away (cancelled RPC)
-                DROPPED.labels("cancelled").inc()
-            elif item.deadline is not None and item.deadline <= now:
-                DROPPED.labels("deadline").inc()
-                item.future.set_exception(
-                    TimeoutError(f"deadline passed after {1e3 * (now - item.t_enqueue):.1f} ms in the queue")
-                )
-            else:
-                live.append(item)
-        groups: dict[int, list[_Pending]] = {}
-        for item in live:
-            groups.setdefault(item.num_steps, []).append(item)
-        for group in groups.values():
-            if len(group) == 1:
-                await self._run_alone(group[0], loop)
-                continue
-            try:
-                await loop.run_in_executor(self._executor, self._compute, group)
-            except Exception:
-                # Isolate the culprit: one bad request must not fail the robots batched with it.
-                log.exception("batched model call failed; retrying its requests one by one")
-                for item in group:
-                    await self._run_alone(item, loop)
-                continue
-            self._resolve(group)
-
-    async def _run_alone(self, item: _Pending, loop: asyncio.AbstractEventLoop) -> None:
-        try:
-            await loop.run_in_executor(self._executor, self._compute, [item])
-        except Exception as exc:
-            log.exception("model call failed")
-            if item.future is not None and not item.future.done():
-                item.future.set_exception(exc)
-            return
-        self._resolve([item])
-
-    @staticmethod
-    def _resolve(items: list[_Pending]) -> None:
-        for item in items:
-            if item.future is None or item.future.done():
-                continue
-            if item.error is not None:
-                item.future.set_exception(item.error)
-            elif item.result is not None:
-                item.future.set_result(item.result)
+    async def _compute_on_worker(self, items: list[Pending]) -> None:
+        await asyncio.get_running_loop().run_in_executor(self._executor, self._compute, items)
 
     # --- compute (worker thread) -----------------------------------------------------------
 
@@ -477,7 +393,7 @@ class VlaEngine:
         std = torch.as_tensor(self.norm.std[name], device=x.device)
         return ((x.float() - mean) / std).to(x.dtype)
 
-    def _compute(self, items: list[_Pending]) -> None:
+    def _compute(self, items: list[Pending]) -> None:
         t0 = time.monotonic()
         actions, counts = self._sample(
             [i.obs for i in items], [i.seed for i in items], items[0].num_steps, [i.prefix for i in items]
