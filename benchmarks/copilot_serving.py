@@ -23,6 +23,7 @@ import torch
 from _machine import loopback_wakeup  # benchmarks/ is on sys.path when run as a script
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from dexmode.health import wait_grpc_serving
 from services.common.clients.copilot import CopilotClient
 from services.common.types import HandObservation
 from services.copilot_server.checkpoint import available_skills
@@ -65,26 +66,6 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _wait_serving(target: str, timeout: float = 30.0) -> None:
-    import grpc
-    from grpc_health.v1 import health_pb2, health_pb2_grpc
-
-    deadline = time.time() + timeout
-    with grpc.insecure_channel(target) as ch:
-        stub = health_pb2_grpc.HealthStub(ch)
-        while time.time() < deadline:
-            try:
-                if (
-                    stub.Check(health_pb2.HealthCheckRequest(), timeout=1).status
-                    == health_pb2.HealthCheckResponse.SERVING
-                ):
-                    return
-            except grpc.RpcError:
-                pass
-            time.sleep(0.2)
-    raise TimeoutError(f"{target} not SERVING after {timeout}s")
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=2000)
@@ -115,7 +96,7 @@ def main() -> None:
     ctrl, act, null = [], [], []
     client = CopilotClient(f"127.0.0.1:{port}")
     client.wait_ready(30)
-    _wait_serving(f"127.0.0.1:{port}")
+    wait_grpc_serving(f"127.0.0.1:{port}", 30.0, alive=lambda: proc.poll() is None)
     with client, client.control() as hand:
         for o in obs[:200]:
             hand.step(o)

@@ -32,11 +32,11 @@ import sys
 import time
 from typing import Any
 
-import grpc
 import numpy as np
 import torch
 from _machine import loopback_wakeup  # benchmarks/ is on sys.path when run as a script
 
+from dexmode.health import wait_grpc_serving
 from services.common.clients.vla import AsyncVlaClient, VlaClient, synthetic_observation
 from services.vla_server.engine import EngineConfig, VlaEngine
 from services.vla_server.server import ServerThread, VlaServer, VlaServerConfig
@@ -77,22 +77,13 @@ class _ServerProcess:
         cmd += ["--max-batch", str(max_batch), "--max-queue-delay-ms", str(delay_ms), "--log-level", "warning"]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
-    def wait_serving(self, client: VlaClient, timeout: float = 180.0) -> None:
-        from grpc_health.v1 import health_pb2, health_pb2_grpc
-
-        stub = health_pb2_grpc.HealthStub(client._channel)
-        stop_at = time.monotonic() + timeout
-        while time.monotonic() < stop_at:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"vla server exited: {self.proc.stderr.read() if self.proc.stderr else ''}")
-            try:
-                status = stub.Check(health_pb2.HealthCheckRequest(), timeout=1).status
-                if status == health_pb2.HealthCheckResponse.SERVING:
-                    return
-            except grpc.RpcError:
-                pass
-            time.sleep(0.2)
-        raise TimeoutError("vla server did not report SERVING")
+    def wait_serving(self, timeout: float = 180.0) -> None:
+        wait_grpc_serving(
+            f"127.0.0.1:{self.port}",
+            timeout,
+            alive=lambda: self.proc.poll() is None,
+            describe=lambda: self.proc.stderr.read() if self.proc.stderr and self.proc.poll() is not None else "",
+        )
 
     def stop(self) -> None:
         self.proc.terminate()
@@ -127,7 +118,7 @@ def latency(args: argparse.Namespace) -> dict[str, Any]:
     try:
         for encoding in ("raw", "jpeg"):
             with VlaClient(f"127.0.0.1:{server.port}", timeout=60, token="", image_encoding=encoding) as client:
-                server.wait_serving(client)
+                server.wait_serving()
                 for k in range(5):  # warm the channel, the allocator and both engines
                     client.infer(obs, seed=k, num_steps=args.num_steps)
                     in_process(k)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import time
 import urllib.error
 import urllib.request
+from collections.abc import Callable
 
 
 def grpc_serving(target: str, timeout: float = 2.0, service: str = "") -> bool:
@@ -18,6 +20,25 @@ def grpc_serving(target: str, timeout: float = 2.0, service: str = "") -> bool:
         except grpc.RpcError:
             return False
         return bool(reply.status == health_pb2.HealthCheckResponse.SERVING)
+
+
+def wait_grpc_serving(
+    target: str, timeout: float = 60.0, alive: Callable[[], bool] | None = None, describe: Callable[[], str] = str
+) -> None:
+    """Block until ``target`` reports SERVING; raise early when ``alive()`` turns False (the process died).
+
+    Raises:
+        RuntimeError: the process exited (``describe()`` says why, e.g. its log tail).
+        TimeoutError: not SERVING within ``timeout``.
+    """
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if alive is not None and not alive():
+            raise RuntimeError(f"{target}: the server exited before SERVING\n{describe()}")
+        if grpc_serving(target, timeout=1.0):
+            return
+        time.sleep(0.2)
+    raise TimeoutError(f"{target} not SERVING within {timeout:.0f} s\n{describe()}")
 
 
 def http_ok(url: str, timeout: float = 2.0) -> bool:

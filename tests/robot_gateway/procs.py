@@ -9,7 +9,6 @@ import sys
 import time
 from pathlib import Path
 
-import grpc
 import httpx
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -61,22 +60,9 @@ class Proc:
 
 
 def wait_grpc_serving(target: str, proc: Proc, timeout: float = 60.0) -> None:
-    from grpc_health.v1 import health_pb2, health_pb2_grpc
+    from dexmode.health import wait_grpc_serving as wait
 
-    t_end = time.monotonic() + timeout
-    with grpc.insecure_channel(target) as ch:
-        stub = health_pb2_grpc.HealthStub(ch)
-        while time.monotonic() < t_end:
-            if not proc.alive():
-                raise RuntimeError(f"{proc.name} exited:\n{proc.tail()}")
-            try:
-                status = stub.Check(health_pb2.HealthCheckRequest(), timeout=1).status
-                if status == health_pb2.HealthCheckResponse.SERVING:
-                    return
-            except grpc.RpcError:
-                pass
-            time.sleep(0.2)
-    raise TimeoutError(f"{proc.name} not SERVING within {timeout}s:\n{proc.tail()}")
+    wait(target, timeout, alive=proc.alive, describe=proc.tail)
 
 
 def wait_http_ready(url: str, proc: Proc, timeout: float = 60.0) -> None:
