@@ -71,6 +71,7 @@ def evaluate(
     as_json: bool = typer.Option(False, "--json", help="print the JSON instead of the table"),
     out: Path = typer.Option(None, help="write the JSON here (default: beside the checkpoint, eval.json)"),
     threads: int = typer.Option(2),
+    checkpoints: Path = typer.Option(None, help="checkpoint root to evaluate (default: the shipped checkpoints)"),
 ) -> None:
     """Success (≥ 2π about the axis within 20 s, no drop), drop rate and mean rad/s per object."""
     from services.copilot_server.evaluate import EvalOptions, format_table, run_eval
@@ -84,6 +85,7 @@ def evaluate(
         baseline=baseline,
         teacher=teacher,
         threads=threads,
+        root=checkpoints,
     )
     result = run_eval(opts, out=out)
     if as_json:
