@@ -10,8 +10,11 @@
    On a shared 2-vCPU VM the paced tick costs several times the back-to-back one even when the
    pacer spins instead of sleeping (measured: 0.068 vs 0.35 ms p50, one thread, memory sink), and
    re-running part of the tick during the spin halves it: what is lost between ticks is the cache
-   contents, not the CPU. A dedicated core (isolcpus, as a robot host would give the loop) is the
-   setting the budget is meant for. Back to back, the episode log's encoder thread takes the GIL
+   contents, not the CPU. The pacer therefore runs the tick's side-effect-free parts (safety clamps,
+   state/record constructors, the arbiter, the chunk lookup) during its final spin
+   (``ControlLoop._warm_caches``), which brings the paced tick from p50 0.34-0.43 to 0.15-0.18 ms here.
+   A dedicated core (isolcpus, as a robot host would give the loop) is the setting the budget is
+   meant for. Back to back, the episode log's encoder thread takes the GIL
    between ticks that no longer have a sleep between them, so lockstep is judged on thread CPU time.
 2. End to end: the ``mujoco`` backend in real time with a ``tiny`` VLA server process over gRPC
    (random weights: the figure is the loop, not the policy): tick rate, overruns, chunk latency.

@@ -68,7 +68,7 @@ class ControlLoop:
                 fixed_latency_ticks=clock.lockstep_latency_ticks or cfg.lockstep_latency_ticks,
                 real_time_chunking=spec.real_time_chunking,
             )  # fmt: skip
-        self.pacer = Pacer(self.dt, paced=clock.mode != "lockstep")
+        self.pacer = Pacer(self.dt, paced=clock.mode != "lockstep", warm=self._warm_caches)
         self.stats = LoopStats()
         self.step = 0
         self.status = "pending"
@@ -176,6 +176,22 @@ class ControlLoop:
         self.emit("stop", status=self.status, reason=self.reason, steps=self.step, success=self.success,
                   task=self.task_metrics, summary=self.stats.summary())  # fmt: skip
         self.d.sink.close()
+
+    def _warm_caches(self) -> None:
+        """Run the tick's pure parts on the last tick's values (no side effects): see ``pacing``."""
+        st = self._last_state
+        if st is None:
+            return
+        sent = self._last_sent
+        RobotState(st.qpos, st.qvel, st.force, st.tactile, st.time)
+        vla = self.buffer.action_for(self.step) if self.scheduler is not None else None
+        arbiter.engaged_hands(self.spec.mode, self._trig_on, self.spec.copilot_hand, {})
+        composed = arbiter.compose(self.spec.mode, sent, vla, None, {})
+        self.safety.apply(composed.target, sent)
+        command = np.empty(emb.ACTION_DIM, dtype=np.float32)
+        command[: emb.STATE_DIM] = sent
+        TickRecord(self.step, st.time, 0.0, st.qpos, st.qvel, st.force, st.tactile, command, _NAN64,
+                   composed.hand_sources, composed.arm_source, 0.0, "ok")  # fmt: skip
 
     def _overrun(self, late_s: float) -> None:
         self.stats.overruns += 1

@@ -197,3 +197,26 @@ def test_real_time_chunking_sends_the_tail_and_the_next_chunk_continues_it() -> 
         else:
             assert all("previous_tail" not in s for s in sent)
     assert gaps[True] < 0.2 * gaps[False], gaps
+
+
+def test_cache_warming_between_ticks_changes_nothing_the_loop_does() -> None:
+    def run(warm: bool):  # type: ignore[no-untyped-def]
+        loop, backend, sink = run_loop(
+            spec(max_steps=80, chunk_threshold=10), ScriptedPolicy(), clock="lockstep", latency_ticks=3, start=False
+        )
+        tick = loop._tick
+
+        def warmed_tick() -> None:
+            for _ in range(3 if warm else 0):
+                loop._warm_caches()  # what the pacer's spin runs before each paced tick
+            tick()
+
+        loop._tick = warmed_tick  # type: ignore[method-assign]
+        loop.start()
+        assert loop.join(30) and loop.status == "completed"
+        return [f.command.copy() for f in sink.frames], list(backend.received), kinds(sink)
+
+    plain, warmed = run(False), run(True)
+    assert all(np.array_equal(a, b) for a, b in zip(plain[0], warmed[0], strict=True))
+    assert all(np.array_equal(a, b) for a, b in zip(plain[1], warmed[1], strict=True))
+    assert plain[2] == warmed[2]
