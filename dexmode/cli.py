@@ -83,16 +83,17 @@ def up(
     log_dir: Annotated[Path, typer.Option(help="Per-service logs.")] = Path("out/logs"),
 ) -> None:
     """Start the services of docker-compose.yml as local processes; Ctrl-C stops them all."""
-    from dexmode.launcher import Launcher, LaunchError, run_forever
+    from dexmode.launcher import Launcher, LaunchError, run_forever, stop_on_signals
 
     _setup_logging()
+    stop = stop_on_signals()  # before the first child starts: a SIGTERM from now on stops everything cleanly
     launcher = Launcher(only=only, log_dir=log_dir)
     try:
         launcher.start(on_healthy=lambda n: typer.echo(f"[up] {n} healthy"))
     except LaunchError as exc:
         _fail(str(exc))
     typer.echo(f"[up] all healthy; REDIS_URL={launcher.redis_url}; logs in {log_dir}/ — Ctrl-C to stop")
-    raise typer.Exit(run_forever(launcher))
+    raise typer.Exit(run_forever(launcher, stop))
 
 
 @app.command()

@@ -196,11 +196,17 @@ class Launcher:
         self.stop()
 
 
-def run_forever(launcher: Launcher) -> int:
-    """Block until Ctrl-C/SIGTERM or a service dies; then stop everything. Returns an exit code."""
+def stop_on_signals() -> threading.Event:
+    """An event that Ctrl-C/SIGTERM set; install it before starting anything, so no signal finds the default."""
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def run_forever(launcher: Launcher, stop: threading.Event | None = None) -> int:
+    """Block until ``stop`` is set (Ctrl-C/SIGTERM) or a service dies; then stop everything. Returns an exit code."""
+    stop = stop or stop_on_signals()
     code = 0
     while not stop.wait(0.5):
         dead = launcher.dead()
