@@ -87,8 +87,14 @@ class RedisSink:
         with self._cond:
             while len(self._pending) >= self._max_pending and not self._closed:
                 self._cond.wait(0.1)  # back-pressure, never a dropped record
-            self._pending.append((kind, item))
-            self._cond.notify()
+            if not self._closed:
+                self._pending.append((kind, item))
+                self._cond.notify()
+                return
+        try:  # after close the encoder is gone: try inline, so a late record is refused loudly, not lost silently
+            self._encode(kind, item)
+        except Exception as exc:
+            self._failed(kind, exc)
 
     def frame(self, rec: TickRecord) -> None:
         self._put("frame", rec)
