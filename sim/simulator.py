@@ -103,10 +103,18 @@ class Simulator:
         return SimState(qpos, qvel, _gather(d.sensordata, self._force), _gather(d.sensordata, self._tactile), self.time)
 
     def render(
-        self, cameras: list[str] | tuple[str, ...], height: int = 224, width: int = 224
+        self,
+        cameras: list[str] | tuple[str, ...],
+        height: int = 224,
+        width: int = 224,
+        data: mujoco.MjData | None = None,
     ) -> dict[str, np.ndarray]:
-        """``{camera: [height, width, 3] uint8}`` offscreen; the renderer per size is reused."""
-        return self._renderer.render(self.data, cameras, height, width)
+        """``{camera: [height, width, 3] uint8}`` offscreen; the renderer per size is reused.
+
+        ``data``: render this state instead of the live one (e.g. a snapshot taken with ``mj_copyData``, so
+        the physics can step on while a GL thread renders).
+        """
+        return self._renderer.render(self.data if data is None else data, cameras, height, width)
 
     # --- in-hand scenes ---------------------------------------------------------------------
 

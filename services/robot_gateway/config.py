@@ -128,7 +128,6 @@ class GatewayConfig:
         vla_target / copilot_target: gRPC targets (``dns:///host:port`` for round-robin).
         vla_deadline_s: per-request deadline.
         image_hz / log_cameras / log_image_size: camera frames written to the episode log.
-        obs_cameras_per_tick: in real time, VLA cameras rendered per tick while capturing an observation.
         copilot_hz: copilot observation rate when the server does not declare one.
         copilot_stale_s: a copilot target older than this is not used (hold).
         teleop_timeout_s: operator targets older than this are not used (hold).
@@ -150,7 +149,6 @@ class GatewayConfig:
     image_hz: float = float(emb.DATASET_IMAGE_HZ)
     log_cameras: tuple[str, ...] = ("head_left",)
     log_image_size: int = 224
-    obs_cameras_per_tick: int = 1
     copilot_hz: float = 20.0
     copilot_stale_s: float = 0.25
     teleop_timeout_s: float = 0.25

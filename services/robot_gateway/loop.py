@@ -14,6 +14,8 @@ import threading
 import time
 import traceback
 from collections import deque
+from collections.abc import Mapping
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -80,7 +82,9 @@ class ControlLoop:
         self._trig_on = False
         self._had_vla = False
         self._pedals: Any = None
-        self._capture: tuple[RobotState, int, dict[str, np.ndarray]] | None = None
+        self._capture: tuple[RobotState, int, Future[Mapping[str, np.ndarray]]] | None = None
+        self._log_queue: deque[tuple[int, float, dict[str, np.ndarray], Future[Mapping[str, np.ndarray]] | None]]
+        self._log_queue = deque()
         """An observation being captured: (state, step, frames so far)."""
         self._misses = getattr(deps.backend, "deadline_misses", 0)
         self._frames: dict[str, np.ndarray] = {}
@@ -164,6 +168,10 @@ class ControlLoop:
         while self._posted:
             kind, fields = self._posted.popleft()
             self.emit(kind, **fields)
+        try:
+            self._flush_images(wait=True)  # the frames of the last ticks are still being rendered
+        except Exception as exc:
+            log.warning("episode %s: last camera frames lost: %s", self.id, exc)
         self.hands.release_all()
         if self.scheduler is not None:
             self.scheduler.stop(timeout=0.5)
@@ -226,20 +234,21 @@ class ControlLoop:
                 if self.stats.should_log("deadline_miss"):
                     self.emit("deadline_miss", total=misses)
             if self._image_every and step % self._image_every == 0:
-                images = self._log_images(state, step, images)
+                self._log_images(state, step, images)
+            elif self._log_queue:
+                self._flush_images()
         self._last_sent, self._last_state = sent, state
-        if images and self._image_every and step % self._image_every == 0:
-            self._frames = {c: images[c] for c in self.cfg.log_cameras if c in images}
         self._log_tick(state, sent, vla, composed, trigger, flag)
         self.stats.tick(composed.hand_sources, self.hands.engaged, time.perf_counter() - t0, time.thread_time() - c0)
         self.step += 1
 
     def _maybe_request(self, state: RobotState, step: int) -> dict[str, np.ndarray]:
-        """Capture and submit an observation when the scheduler wants one; return any frames rendered.
+        """Capture and submit an observation when the scheduler wants one; return frames of *this* tick.
 
-        In real time the VLA cameras are rendered ``obs_cameras_per_tick`` per tick (a 224² frame
-        costs milliseconds), so one capture spans a few ticks; the observation carries the state of
-        the tick the capture started at, and its chunk is aligned to that tick.
+        The capture snapshots this tick's state and renders the VLA cameras off the loop thread
+        (``backend.render_async``); the observation is submitted on the first tick its frames are ready,
+        carrying the state and step of the capture tick, to which its chunk is aligned. Lockstep waits for
+        the frames at once.
         """
         sch = self.scheduler
         if sch is None:
@@ -249,21 +258,19 @@ class ControlLoop:
         if self._capture is None:
             if not sch.wants_observation(step, self.buffer):
                 return {}
-            self._capture = (state, step, {})
-        first, first_step, images = self._capture
-        per_tick = len(emb.VLA_CAMERAS) if sch.lockstep else max(1, self.cfg.obs_cameras_per_tick)
-        todo = [c for c in emb.VLA_CAMERAS if c not in images][:per_tick]
-        new = dict(self.d.backend.render(todo, emb.IMAGE_HEIGHT, emb.IMAGE_WIDTH))
-        images.update(new)
-        if len(images) < len(emb.VLA_CAMERAS):
-            return new
+            frames = self.d.backend.render_async(emb.VLA_CAMERAS, emb.IMAGE_HEIGHT, emb.IMAGE_WIDTH)
+            self._capture = (state, step, frames)
+        first, first_step, pending = self._capture
+        if not (sch.lockstep or pending.done()):
+            return {}
         self._capture = None
+        images = dict(pending.result())
         obs = Observation(images, self.spec.instruction, first.qpos, first.force, first.tactile, first_step, first.time)
         sch.submit(obs, first_step, self.buffer.tail(first_step))
         if sch.lockstep:  # lockstep: wait for the answer now, it is placed `latency` ticks ahead
             for kind, fields in sch.poll(step, self.buffer):
                 self.emit(kind, **fields)
-        return new
+        return images if first_step == step else {}
 
     def _vla_action(self, step: int) -> np.ndarray | None:
         if self.scheduler is None:
@@ -290,15 +297,26 @@ class ControlLoop:
                                     state, self._last_sent, step)  # fmt: skip
         return arbiter.compose(mode, self._last_sent, vla, teleop, targets), trigger
 
-    def _log_images(self, state: RobotState, step: int, have: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def _log_images(self, state: RobotState, step: int, have: dict[str, np.ndarray]) -> None:
+        """Queue this tick's log cameras: frames already rendered this tick are reused, the rest rendered off
+        the loop thread and handed to the sink, in step order, when ready (at once in lockstep)."""
         size = self.cfg.log_image_size
-        missing = [c for c in self.cfg.log_cameras if not (c in have and have[c].shape[0] == size)]
-        frames = dict(have)
-        if missing:
-            frames.update(self.d.backend.render(missing, size, size))
-        for cam in self.cfg.log_cameras:
-            self.d.sink.image(step, cam, frames[cam], state.time)
-        return frames
+        reuse = {c: have[c] for c in self.cfg.log_cameras if c in have and have[c].shape[0] == size}
+        missing = [c for c in self.cfg.log_cameras if c not in reuse]
+        pending = self.d.backend.render_async(missing, size, size) if missing else None
+        self._log_queue.append((step, state.time, reuse, pending))
+        self._flush_images(wait=self.scheduler is not None and self.scheduler.lockstep)
+
+    def _flush_images(self, wait: bool = False) -> None:
+        """Hand finished log frames to the sink, oldest first; ``wait`` blocks for every pending one."""
+        q = self._log_queue
+        while q and (wait or q[0][3] is None or q[0][3].done()):
+            step, t, frames, pending = q.popleft()
+            if pending is not None:
+                frames = {**frames, **pending.result()}
+            for cam in self.cfg.log_cameras:
+                self.d.sink.image(step, cam, frames[cam], t)
+            self._frames = dict(frames)
 
     def _log_tick(self, state: RobotState, sent: np.ndarray, vla: np.ndarray | None, composed: arbiter.Composed,
                   trigger: float, flag: str) -> None:  # fmt: skip

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from services.common import embodiment as emb
+from services.common.types import ActionChunk, Observation
 from services.robot_gateway.backends import make_backend
 from services.robot_gateway.config import EpisodeSpec, GatewayConfig
 from services.robot_gateway.loop import ControlLoop, LoopDeps
@@ -220,3 +221,36 @@ def test_cache_warming_between_ticks_changes_nothing_the_loop_does() -> None:
     assert all(np.array_equal(a, b) for a, b in zip(plain[0], warmed[0], strict=True))
     assert all(np.array_equal(a, b) for a, b in zip(plain[1], warmed[1], strict=True))
     assert plain[2] == warmed[2]
+
+
+def test_sim_cameras_render_off_the_loop_thread_from_the_capture_ticks_state() -> None:
+    backend = make_backend("mujoco", clock="realtime")
+    backend.connect()
+    try:
+        backend.reset(3)
+        now = backend.render(["head_left"], 64, 64)["head_left"]
+        snap = backend.render_async(["head_left"], 64, 64)  # the state of this instant...
+        for _ in range(25):  # ...while the arms move on
+            backend.send_command(backend.read_state().qpos + 0.04)
+        later = backend.render(["head_left"], 64, 64)["head_left"]
+        assert np.array_equal(snap.result()["head_left"], now) and not np.array_equal(now, later)
+
+        policy = ScriptedPolicy()
+        seen: list[Observation] = []
+
+        def infer(obs: Observation) -> ActionChunk:
+            seen.append(obs)
+            return policy(obs)
+
+        sink = MemorySink(keep=10_000)
+        cfg = GatewayConfig(backend="mujoco", image_hz=10.0, log_image_size=64)
+        loop = ControlLoop("cams", spec(max_steps=60, chunk_threshold=45), cfg, LoopDeps(backend, sink, infer))
+        loop.start()
+        assert loop.join(60) and loop.status == "completed"
+        assert [s for s, _ in sink.images] == list(range(0, 60, 5))  # every log frame, in step order
+        assert seen and all(sorted(o.images) == sorted(emb.VLA_CAMERAS) for o in seen)
+        assert all(o.images["head_left"].shape == emb.IMAGE_SHAPE for o in seen)
+        chunks = [f for k, _, f in sink.events if k == "chunk"]
+        assert [c["obs_step"] for c in chunks] == [o.step for o in seen][: len(chunks)]
+    finally:
+        backend.disconnect()

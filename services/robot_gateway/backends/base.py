@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Mapping, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -130,6 +131,19 @@ class RobotBackend(abc.ABC):
     def render(self, cameras: Sequence[str], height: int, width: int) -> Mapping[str, np.ndarray]:
         """Camera frames ``[H, W, 3]`` uint8 by name; backends without cameras return black frames."""
         return {c: np.zeros((height, width, 3), dtype=np.uint8) for c in cameras}
+
+    def render_async(self, cameras: Sequence[str], height: int, width: int) -> Future[Mapping[str, np.ndarray]]:
+        """Start rendering the current state; the future holds :meth:`render`'s frames.
+
+        The default renders now and returns a finished future; the sim renders a snapshot on its GL thread
+        while the loop goes on.
+        """
+        fut: Future[Mapping[str, np.ndarray]] = Future()
+        try:
+            fut.set_result(self.render(cameras, height, width))
+        except Exception as exc:
+            fut.set_exception(exc)
+        return fut
 
     def task_metrics(self) -> dict[str, float]:
         """Named task measurements since the last reset (sim: object lift, in-hand rotation, drop); {} if none."""

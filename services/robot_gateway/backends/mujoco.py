@@ -12,7 +12,7 @@ One ``send_command`` advances the physics by one control period (``substeps`` ph
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
 import mujoco
@@ -79,6 +79,9 @@ class MujocoBackend(RobotBackend):
         names = [sim.model.body(i).name for i in range(sim.model.nbody)]
         self._objects = np.array([i for i, n in enumerate(names) if n.startswith("obj_")], dtype=int)
         self._z0 = sim.data.xpos[self._objects, 2].copy()
+        self._snaps = [mujoco.MjData(sim.model) for _ in range(4)]
+        self._snap_busy: list[Future[Mapping[str, np.ndarray]] | None] = [None] * len(self._snaps)
+        self._snap_next = 0
         self._connected = True
 
     @property
@@ -123,6 +126,24 @@ class MujocoBackend(RobotBackend):
 
     def render(self, cameras: Sequence[str], height: int, width: int) -> Mapping[str, np.ndarray]:
         return self._gl.submit(self.sim.render, list(cameras), height, width).result()
+
+    def render_async(self, cameras: Sequence[str], height: int, width: int) -> Future[Mapping[str, np.ndarray]]:
+        """Snapshot the state now (``mj_copyData``, ~20 µs) and render it on the GL thread (GIL released there).
+
+        Snapshots rotate through a small ring; when every slot is still being rendered, this waits for the
+        oldest, so a slow renderer slows the caller rather than corrupting a frame.
+        """
+        sim = self.sim
+        k = self._snap_next % len(self._snaps)
+        self._snap_next += 1
+        busy = self._snap_busy[k]
+        if busy is not None:
+            busy.result()
+        snap = self._snaps[k]
+        mujoco.mj_copyData(snap, sim.model, sim.data)
+        fut: Future[Mapping[str, np.ndarray]] = self._gl.submit(sim.render, list(cameras), height, width, snap)
+        self._snap_busy[k] = fut
+        return fut
 
     def task_metrics(self) -> dict[str, float]:
         """``max_object_lift_m`` (tabletop objects over their start height); in-hand: ``rotation_rad``, ``dropped``."""
