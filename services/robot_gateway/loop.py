@@ -196,10 +196,7 @@ class ControlLoop:
         arbiter.engaged_hands(self.spec.mode, self._trig_on, self.spec.copilot_hand, {})
         composed = arbiter.compose(self.spec.mode, sent, vla, None, {})
         self.safety.apply(composed.target, sent)
-        command = np.empty(emb.ACTION_DIM, dtype=np.float32)
-        command[: emb.STATE_DIM] = sent
-        TickRecord(self.step, st.time, 0.0, st.qpos, st.qvel, st.force, st.tactile, command, _NAN64,
-                   composed.hand_sources, composed.arm_source, 0.0, "ok")  # fmt: skip
+        self._record(st, sent, vla, composed, 0.0, "ok")  # built and dropped: the sink never sees it
 
     def _overrun(self, late_s: float) -> None:
         self.stats.overruns += 1
@@ -318,16 +315,19 @@ class ControlLoop:
                 self.d.sink.image(step, cam, frames[cam], t)
             self._frames = dict(frames)
 
-    def _log_tick(self, state: RobotState, sent: np.ndarray, vla: np.ndarray | None, composed: arbiter.Composed,
-                  trigger: float, flag: str) -> None:  # fmt: skip
+    def _record(self, state: RobotState, sent: np.ndarray, vla: np.ndarray | None, composed: arbiter.Composed,
+                trigger: float, flag: str) -> TickRecord:  # fmt: skip
         command = np.empty(emb.ACTION_DIM, dtype=np.float32)
         command[: emb.STATE_DIM] = sent
         command[emb.TRIGGER] = trigger
-        rec = TickRecord(
+        return TickRecord(
             self.step, state.time, time.time(), state.qpos, state.qvel, state.force, state.tactile, command,
             _NAN64 if vla is None else vla, composed.hand_sources, composed.arm_source, trigger, flag,
         )  # fmt: skip
-        self.d.sink.frame(rec)
+
+    def _log_tick(self, state: RobotState, sent: np.ndarray, vla: np.ndarray | None, composed: arbiter.Composed,
+                  trigger: float, flag: str) -> None:  # fmt: skip
+        self.d.sink.frame(self._record(state, sent, vla, composed, trigger, flag))
         if self.d.feedback is not None:
             self.d.feedback.publish(Feedback(
                 self.step, state.time, state.qpos, state.force, state.tactile, composed.hand_sources,

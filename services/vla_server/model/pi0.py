@@ -238,8 +238,11 @@ class ModeVLA(nn.Module):
         b = inputs.batch_size
         shape = (b, cfg.action_horizon, cfg.action_dim)
         x = torch.randn(shape, device=inputs.state.device) if noise is None else noise.float().clone()
-        eps = x.clone() if prefix is not None else None
-        w = None if prefix_weight is None else prefix_weight.float()[..., None]
+        if (prefix is None) != (prefix_weight is None):
+            raise ValueError("prefix and prefix_weight go together")
+        inpaint = None
+        if prefix is not None and prefix_weight is not None:
+            inpaint = (x.clone(), prefix.float(), prefix_weight.float()[..., None])
         counts = torch.zeros(b, cfg.mode.num_experts, dtype=torch.int64, device=x.device)
         cache = self.prefill(inputs) if use_cache else None
         dt = -1.0 / num_steps
@@ -250,9 +253,10 @@ class ModeVLA(nn.Module):
             else:
                 v, stats = self.forward_velocity(inputs, x, t)
             x = x + dt * v
-            if prefix is not None and eps is not None and w is not None:
+            if inpaint is not None:
+                eps, target, w = inpaint
                 t_next = 0.0 if k == num_steps - 1 else 1.0 + (k + 1) * dt
-                x = w * (t_next * eps + (1.0 - t_next) * prefix.float()) + (1.0 - w) * x
+                x = w * (t_next * eps + (1.0 - t_next) * target) + (1.0 - w) * x
             if stats is not None:
                 counts += stats.counts
         if cfg.no_copilot:
