@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -25,6 +24,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from dexmode.health import wait_grpc_serving
 from services.common.clients.copilot import CopilotClient
+from services.common.net import free_port
 from services.common.types import HandObservation
 from services.copilot_server.checkpoint import available_skills
 from services.copilot_server.engine import CopilotEngine
@@ -60,12 +60,6 @@ def _root() -> Path | None:
     return tmp
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=2000)
@@ -86,7 +80,7 @@ def main() -> None:
         engine.step(stream, o)
         core.append(time.perf_counter() - t0)
 
-    port = _free_port()
+    port = free_port()
     # The server runs in its own process, as in deployment (a same-process server shares the client's GIL).
     cmd = [sys.executable, "-c", "from services.copilot_server.cli import serve_app; serve_app()"]
     cmd += ["--host", "127.0.0.1", "--port", str(port), "--grace-s", "1"]
@@ -124,7 +118,7 @@ def main() -> None:
         "grpc_control_step": _pct(ctrl),
         "grpc_act": _pct(act),
         "grpc_null_unary": _pct(null),
-        "machine": loopback_wakeup(_free_port()),
+        "machine": loopback_wakeup(free_port()),
         "budget_p99_ms": BUDGET_P99_MS,
     }
     result["within_budget"] = result["grpc_control_step"]["p99_ms"] <= BUDGET_P99_MS

@@ -113,13 +113,10 @@ def _start_vla(port: int) -> subprocess.Popen[bytes]:
 
 def end_to_end(seconds: float) -> dict[str, object]:
     """The mujoco backend in real time with the tiny VLA over gRPC."""
-    import socket
-
+    from services.common.net import free_port
     from services.robot_gateway.clients import vla_infer_factory
 
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
+    port = free_port()
     proc = _start_vla(port)
     try:
         cfg = GatewayConfig(backend="mujoco", vla_target=f"127.0.0.1:{port}")

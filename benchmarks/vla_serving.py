@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -38,6 +37,7 @@ from _machine import loopback_wakeup  # benchmarks/ is on sys.path when run as a
 
 from dexmode.health import wait_grpc_serving
 from services.common.clients.vla import AsyncVlaClient, VlaClient, synthetic_observation
+from services.common.net import free_port
 from services.vla_server.engine import EngineConfig, VlaEngine
 from services.vla_server.server import ServerThread, VlaServer, VlaServerConfig
 
@@ -61,17 +61,11 @@ def _server(args: argparse.Namespace, max_batch: int, delay_ms: float) -> Server
     return ServerThread(VlaServer(VlaServerConfig(host="127.0.0.1", port=0), engine)).start()
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
 class _ServerProcess:
     """``dexmode serve vla`` in its own process, as a robot would meet it (no shared GIL with the client)."""
 
     def __init__(self, args: argparse.Namespace, max_batch: int, delay_ms: float) -> None:
-        self.port = _free_port()
+        self.port = free_port()
         cmd = [sys.executable, "-m", "dexmode.cli", "serve", "vla", "--preset", args.preset, "--device", args.device]
         cmd += ["--dtype", args.dtype, "--host", "127.0.0.1", "--port", str(self.port), "--threads", str(args.threads)]
         cmd += ["--max-batch", str(max_batch), "--max-queue-delay-ms", str(delay_ms), "--log-level", "warning"]
@@ -224,7 +218,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    cal = loopback_wakeup(_free_port())
+    cal = loopback_wakeup(free_port())
     lat = latency(args)
     import os
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -21,6 +20,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from services.common.clients.copilot import CopilotClient
 from services.common.codec import encode_tensor
 from services.common.errors import ValidationError
+from services.common.net import free_port
 from services.common.proto_gen.dexmode.v1 import copilot_pb2, copilot_pb2_grpc
 from services.copilot_server.engine import CopilotEngine
 from services.copilot_server.server import ServeOptions, build
@@ -136,14 +136,8 @@ def test_client_maps_invalid_argument(client: CopilotClient) -> None:
         client.act(hand_obs(1, skill="juggle"))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_cli_serve_ping_and_sigterm(ckpt_root: Path) -> None:
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     code = "from services.copilot_server.cli import serve_app; serve_app()"
     args = ["--host", "127.0.0.1", "--port", str(port), "--checkpoints", str(ckpt_root), "--grace-s", "1"]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import socket
 import time
 from collections.abc import Callable, Iterator
 
@@ -15,12 +14,6 @@ from services.common.types import ActionChunk, HandCommand, HandObservation, Obs
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, as `make test` sets it
 REDIS_URL = os.environ.get("REDIS_URL", "redis://127.0.0.1:6379/0")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_until(cond: Callable[[], object], timeout: float = 10.0, every: float = 0.02) -> object:

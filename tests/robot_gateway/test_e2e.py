@@ -17,9 +17,10 @@ import pytest
 
 from services.common import embodiment as emb
 from services.common.episode_log.reader import EpisodeReader
+from services.common.net import free_port
 
 from . import procs
-from .conftest import REDIS_URL, free_port, wait_until
+from .conftest import REDIS_URL, wait_until
 
 pytestmark = pytest.mark.timeout(240)
 

@@ -11,6 +11,7 @@ import pytest
 
 from dexmode.compose import load_compose
 from dexmode.launcher import Launcher, LaunchError, selection
+from services.common.net import free_port
 
 FAKE = """
 name: t
@@ -32,18 +33,10 @@ services:
 """
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def compose_file(tmp_path: Path) -> Path:
     path = tmp_path / "compose.yml"
-    port = _free_port()
+    port = free_port()
     probe = f"import urllib.request; urllib.request.urlopen('http://127.0.0.1:{port}/')"
     path.write_text(FAKE.format(py=sys.executable, port=port, probe=probe))
     return path

@@ -5,21 +5,15 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 
 from typer.testing import CliRunner
 
+from services.common.net import free_port
 from services.vla_server.server import ServerThread
 from tests.vla_server.conftest import health_status
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def test_cli_module_imports_only_typer_and_stdlib() -> None:
@@ -48,7 +42,7 @@ def test_ping_reports_unreachable_server() -> None:
 
 
 def test_serve_process_turns_serving_then_stops_cleanly_on_sigterm() -> None:
-    port = _free_port()
+    port = free_port()
     env = dict(os.environ, DEXMODE_LOG_FORMAT="json", DEXMODE_VLA_TOKEN="", OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "services.vla_server.cli", "--preset", "tiny", "--port", str(port), "--threads", "1"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
