@@ -6,6 +6,9 @@ Layout::
     checkpoints/<skill>/student.safetensors  # the policy that serves (no privileged input)
     checkpoints/<skill>/teacher.safetensors  # the privileged teacher (evaluation only)
     checkpoints/<skill>/eval.json            # the Table-I analog numbers for this checkpoint
+
+A skill may also ship as per-object experts behind a router (``experts.py``): the same files, with the experts'
+weights under ``experts.<i>.`` and ``config.experts`` naming them.
 """
 
 from __future__ import annotations
@@ -75,6 +78,9 @@ class SkillConfig:
     axis_agnostic: bool = False
     """The skill ignores the commanded axis (``hold``): any known axis name, ``""`` or ``none`` is accepted and the
     observation carries the axis it was trained with (``axes[0]``)."""
+    experts: tuple[str, ...] = ()
+    """Per-object experts behind a router, in router order (``experts.py``); empty for a single policy."""
+    router_hidden: tuple[int, ...] = ()
     training: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
@@ -84,7 +90,16 @@ class SkillConfig:
     def from_json(cls, data: dict[str, Any]) -> SkillConfig:
         d = dict(data)
         d["obs"] = ObsSpec(**d.get("obs", {}))
-        for key in ("axes", "joint_lower", "joint_upper", "head_hidden", "adapt_hidden", "encoder_hidden"):
+        for key in (
+            "axes",
+            "joint_lower",
+            "joint_upper",
+            "head_hidden",
+            "adapt_hidden",
+            "encoder_hidden",
+            "experts",
+            "router_hidden",
+        ):
             if key in d:
                 d[key] = tuple(d[key])
         known = set(cls.__dataclass_fields__)

@@ -1,6 +1,7 @@
 """IMCopilot commands; the roof CLI mounts them (typer and stdlib only at module level):
 
 dexmode train copilot --skill rotate --object all --steps 20000000 [--resume]
+dexmode train copilot-experts --skill rotate --expert pingpong=DIR --expert tennis=DIR --expert apple=DIR
 dexmode eval copilot --skill rotate --trials 30 --json
 dexmode serve copilot --port 50061
 dexmode copilot ping --target HOST:PORT --json
@@ -57,6 +58,37 @@ def train(
         init_teacher=(init_from / "teacher.safetensors" if init_from and init_from.is_dir() else init_from),
     )
     run(opts)
+
+
+@train_app.command("copilot-experts")
+def train_experts(
+    skill: str = typer.Option("rotate", help="the skill the experts were trained for"),
+    expert: list[str] = typer.Option(..., help="NAME=SKILL_DIR, one per object, e.g. pingpong=runs/pp/ckpt/rotate"),
+    out: Path = typer.Option(None, help="checkpoint root to write into (default: the shipped checkpoints)"),
+    steps: int = typer.Option(150, help="control steps of router data per object and axis"),
+    envs: int = typer.Option(32, help="parallel envs per object and axis while gathering"),
+    threads: int = typer.Option(2),
+    seed: int = typer.Option(0),
+) -> None:
+    """Join per-object runs into one skill: their students behind a router trained to recognise the object."""
+    from services.copilot_server.checkpoint import CHECKPOINT_ROOT
+    from services.copilot_server.experts import RouterOptions, compose
+
+    sources: dict[str, Path] = {}
+    for item in expert:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise typer.BadParameter(f"expected NAME=SKILL_DIR, got {item!r}", param_hint="--expert")
+        if name in sources:
+            raise typer.BadParameter(f"expert {name!r} given twice", param_hint="--expert")
+        sources[name] = Path(path)
+    opts = RouterOptions(envs_per_object=envs, steps=steps, threads=threads, seed=seed)
+    try:
+        cfg = compose(skill, sources, out or CHECKPOINT_ROOT, opts)
+    except (FileNotFoundError, ValueError) as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(json.dumps({"checkpoint_id": cfg.checkpoint_id, "experts": list(cfg.experts)} | cfg.training["router"]))
 
 
 @eval_app.command("copilot")

@@ -24,11 +24,11 @@ import numpy as np
 import torch
 from jaxtyping import Float
 from prometheus_client import Counter, Gauge, Histogram
-from safetensors.torch import load_file
 
 from services.common.errors import ValidationError
 from services.common.types import HandCommand, HandObservation
-from services.copilot_server.checkpoint import AXES, ObsSpec, SkillConfig, available_skills, load_config, skill_dir
+from services.copilot_server.checkpoint import AXES, ObsSpec, SkillConfig, available_skills
+from services.copilot_server.experts import ExpertMixture, load_student_policy
 from services.copilot_server.policy import StudentPolicy
 
 STEPS = Counter("copilot_steps_total", "Copilot policy steps", ["skill"])
@@ -67,7 +67,7 @@ class Skill:
     """One loaded skill: its config and the student policy that serves it."""
 
     config: SkillConfig
-    policy: StudentPolicy
+    policy: StudentPolicy | ExpertMixture
     lower: np.ndarray = field(init=False)
     upper: np.ndarray = field(init=False)
 
@@ -77,10 +77,8 @@ class Skill:
 
     @classmethod
     def load(cls, skill: str, root: Path | None = None) -> Skill:
-        cfg = load_config(skill, root)
-        policy = StudentPolicy(cfg.obs.obs_dim, cfg.latent_dim, cfg.obs.hand_dof, cfg.head_hidden, cfg.adapt_hidden)
-        policy.load_state_dict(load_file(str(skill_dir(skill, root) / "student.safetensors")))
-        return cls(cfg, policy.eval().requires_grad_(False))
+        policy, cfg = load_student_policy(skill, root)
+        return cls(cfg, policy)
 
     def delta(self, obs_vec: Float[np.ndarray, " o"]) -> Float[np.ndarray, " a"]:
         """Deterministic ``Δθ`` in [-1, 1] for one assembled observation."""

@@ -20,10 +20,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file
 
-from services.copilot_server.checkpoint import CHECKPOINT_ROOT, SkillConfig, load_config, skill_dir
+from services.copilot_server.checkpoint import CHECKPOINT_ROOT, SkillConfig, skill_dir
 from services.copilot_server.envs import SKILL_PRESETS, sim_config
+from services.copilot_server.experts import ExpertMixture, TeacherSet, load_student_policy, load_teacher_policy
 from services.copilot_server.gait_baseline import FingerGait
 from services.copilot_server.policy import StudentPolicy, TeacherPolicy
 
@@ -45,26 +45,23 @@ class EvalOptions:
     root: Path | None = None
 
 
-def load_student(skill: str, root: Path | None = None) -> tuple[StudentPolicy, SkillConfig]:
-    cfg = load_config(skill, root)
-    pol = StudentPolicy(cfg.obs.obs_dim, cfg.latent_dim, cfg.obs.hand_dof, cfg.head_hidden, cfg.adapt_hidden)
-    pol.load_state_dict(load_file(str(skill_dir(skill, root) / "student.safetensors")))
-    return pol.eval().requires_grad_(False), cfg
+def load_student(skill: str, root: Path | None = None) -> tuple[StudentPolicy | ExpertMixture, SkillConfig]:
+    return load_student_policy(skill, root)
 
 
-def load_teacher(skill: str, root: Path | None = None) -> TeacherPolicy:
-    cfg = load_config(skill, root)
-    pol = TeacherPolicy(
-        cfg.obs.obs_dim, cfg.priv_dim, cfg.latent_dim, cfg.obs.hand_dof, cfg.head_hidden, cfg.encoder_hidden
-    )
-    pol.load_state_dict(load_file(str(skill_dir(skill, root) / "teacher.safetensors")))
-    return pol.eval().requires_grad_(False)
+def load_teacher(skill: str, root: Path | None = None) -> TeacherPolicy | TeacherSet:
+    return load_teacher_policy(skill, root)
 
 
-def student_controller(policy: StudentPolicy) -> Controller:
+def student_controller(policy: StudentPolicy | ExpertMixture, routes: list[np.ndarray] | None = None) -> Controller:
+    """The student's mean action; a mixture's route per env and step is appended to ``routes`` when given."""
+
     def act(obs: dict[str, np.ndarray], env: Any) -> np.ndarray:
+        o = torch.from_numpy(obs["policy"])
         with torch.inference_mode():
-            return policy(torch.from_numpy(obs["policy"])).numpy()
+            if routes is not None and isinstance(policy, ExpertMixture):
+                routes.append(policy.route(o).numpy())
+            return policy(o).numpy()
 
     return act
 
@@ -134,18 +131,31 @@ def run_eval(opts: EvalOptions, out: Path | None = None) -> dict[str, Any]:
     torch.set_num_threads(1)
     t0 = time.time()
     student, cfg = load_student(opts.skill, opts.root)
-    controllers: dict[str, Controller] = {"policy": student_controller(student)}
+    # name -> object -> controller (a teacher set is told the object: it is the privileged oracle)
+    routes: dict[str, list[np.ndarray]] = {}
+    controllers: dict[str, Callable[[str], Controller]] = {
+        "policy": lambda obj: student_controller(student, routes.setdefault(obj, []))
+    }
     if opts.teacher and (skill_dir(opts.skill, opts.root) / "teacher.safetensors").is_file():
-        controllers["teacher"] = teacher_controller(load_teacher(opts.skill, opts.root))
+        teacher = load_teacher(opts.skill, opts.root)
+        controllers["teacher"] = lambda obj: teacher_controller(
+            teacher.for_object(obj) if isinstance(teacher, TeacherSet) else teacher
+        )
     if opts.baseline:
-        controllers["baseline"] = gait_controller(opts.skill, opts.axis, opts.seed)
+        controllers["baseline"] = lambda obj: gait_controller(opts.skill, opts.axis, opts.seed)
     result: dict[str, Any] = {}
-    for name, ctrl in controllers.items():
+    for name, make in controllers.items():
         result[name] = {
-            obj: run_trials(opts.skill, obj, opts.axis, ctrl, opts.trials, opts.seed, opts.threads, opts.seconds)
+            obj: run_trials(opts.skill, obj, opts.axis, make(obj), opts.trials, opts.seed, opts.threads, opts.seconds)
             for obj in opts.objects
         }
         result[name]["overall"] = _overall(result[name])
+    if isinstance(student, ExpertMixture):  # how often the router picked the object's own expert
+        result["routing"] = {
+            obj: {"own_expert_rate": round(float(np.mean(np.concatenate(routes[obj]) == student.names.index(obj))), 4)}
+            for obj in opts.objects
+            if obj in student.names and routes.get(obj)
+        }
     result["meta"] = {
         "skill": opts.skill,
         "axis": opts.axis,
@@ -195,6 +205,9 @@ def format_table(result: dict[str, Any]) -> str:
             frac = f"{r['successes']:>3}/{r['trials']:<3}({100 * r['success_rate']:3.0f}%)"
             row += f" | {frac} {100 * r['drop_rate']:5.0f}% {r['rad_per_s']:9.3f}"
         lines.append(row)
+    if result.get("routing"):
+        own = ", ".join(f"{o} {100 * r['own_expert_rate']:.1f}%" for o, r in result["routing"].items())
+        lines.append(f"router picked the object's own expert: {own}")
     meta = result.get("meta", {})
     lines.append(f"skill={meta.get('skill')} axis={meta.get('axis')} checkpoint={meta.get('checkpoint_id')}")
     return "\n".join(lines)

@@ -1,0 +1,273 @@
+"""Per-object experts behind one skill: a router picks, from the student's own observation, whose policy acts.
+
+One ``rotate`` policy trained on all three objects at once turned the tennis ball but dropped the ping-pong
+ball (3 %); a policy trained on the ping-pong ball alone turned it (63 %) and forgot the others. So a skill may
+ship as a set of experts, one per object, each a full teacher/student pair trained by ``dexmode train copilot
+--object <name>``, plus a router: a small classifier from the student's observation (joint history, fingertip
+forces, axis) to the object in hand. The object's size shows in the grasp, so the router needs no new input and
+the contract (``HandObservation``) is unchanged. Routing is hard top-1 per step::
+
+    k = argmax router(norm(o))      a = expert_k(o)
+
+``dexmode train copilot-experts --skill rotate --expert pingpong=DIR --expert tennis=DIR --expert apple=DIR``
+trains the router on observations each object's own expert visits (and some visited while another expert acts,
+the states a wrong route leads to) and writes one skill checkpoint:
+
+    <skill>/student.safetensors   experts.<i>.* (each a StudentPolicy), router_normalizer.*, router.*
+    <skill>/teacher.safetensors   experts.<i>.* (each a TeacherPolicy; evaluation only, told the object)
+    <skill>/config.json           SkillConfig with ``experts`` (names in router order), each expert's record
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from jaxtyping import Float, Int
+from rsl_rl.modules import MLP, EmpiricalNormalization
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+
+from services.copilot_server.checkpoint import SkillConfig, file_digest, load_config, skill_dir
+from services.copilot_server.policy import StudentPolicy, TeacherPolicy
+
+
+class ExpertMixture(nn.Module):
+    """Top-1 routed students; behaves like one :class:`StudentPolicy` (``forward(obs) -> Δθ``)."""
+
+    def __init__(
+        self, experts: Sequence[StudentPolicy], names: Sequence[str], router_hidden: Sequence[int] = (128, 64)
+    ) -> None:
+        super().__init__()
+        if len(experts) != len(names) or len(experts) < 2:
+            raise ValueError(f"need ≥ 2 experts, one name each; got {len(experts)} experts, {len(names)} names")
+        dims = {(e.obs_dim, e.num_actions) for e in experts}
+        if len(dims) != 1:
+            raise ValueError(f"experts disagree on (obs_dim, num_actions): {sorted(dims)}")
+        self.names = tuple(names)
+        self.obs_dim, self.num_actions = experts[0].obs_dim, experts[0].num_actions
+        self.experts = nn.ModuleList(experts)
+        self.router_normalizer = EmpiricalNormalization(self.obs_dim)
+        self.router = MLP(self.obs_dim, len(experts), list(router_hidden), "elu")
+
+    def logits(self, obs: Float[Tensor, "b o"]) -> Float[Tensor, "b k"]:
+        return self.router(self.router_normalizer(obs))
+
+    def route(self, obs: Float[Tensor, "b o"]) -> Int[Tensor, " b"]:
+        return self.logits(obs).argmax(dim=-1)
+
+    def forward(self, obs: Float[Tensor, "b o"]) -> Float[Tensor, "b a"]:
+        k = self.route(obs)
+        if obs.shape[0] == 1:  # serving: run only the chosen expert
+            return self.experts[int(k)](obs)
+        out = torch.stack([e(obs) for e in self.experts])  # [K, B, A]
+        return out[k, torch.arange(obs.shape[0])]
+
+
+class TeacherSet(nn.Module):
+    """The experts' privileged teachers, for evaluation: the oracle is told the object, so no router."""
+
+    def __init__(self, teachers: Sequence[TeacherPolicy], names: Sequence[str]) -> None:
+        super().__init__()
+        self.names = tuple(names)
+        self.experts = nn.ModuleList(teachers)
+
+    def for_object(self, name: str) -> TeacherPolicy:
+        if name not in self.names:
+            raise ValueError(f"no expert for object {name!r}; experts: {list(self.names)}")
+        return self.experts[self.names.index(name)]  # type: ignore[return-value]
+
+
+def _student(cfg: SkillConfig) -> StudentPolicy:
+    return StudentPolicy(cfg.obs.obs_dim, cfg.latent_dim, cfg.obs.hand_dof, cfg.head_hidden, cfg.adapt_hidden)
+
+
+def _teacher(cfg: SkillConfig) -> TeacherPolicy:
+    return TeacherPolicy(
+        cfg.obs.obs_dim, cfg.priv_dim, cfg.latent_dim, cfg.obs.hand_dof, cfg.head_hidden, cfg.encoder_hidden
+    )
+
+
+def build_student(cfg: SkillConfig) -> StudentPolicy | ExpertMixture:
+    """An untrained policy shaped like ``cfg`` (a plain student, or the experts and their router)."""
+    if not cfg.experts:
+        return _student(cfg)
+    return ExpertMixture([_student(cfg) for _ in cfg.experts], cfg.experts, cfg.router_hidden)
+
+
+def load_student_policy(skill: str, root: Path | None = None) -> tuple[StudentPolicy | ExpertMixture, SkillConfig]:
+    """The serving policy of a skill directory, frozen, with its config."""
+    cfg = load_config(skill, root)
+    policy = build_student(cfg)
+    policy.load_state_dict(load_file(str(skill_dir(skill, root) / "student.safetensors")))
+    return policy.eval().requires_grad_(False), cfg
+
+
+def load_teacher_policy(skill: str, root: Path | None = None) -> TeacherPolicy | TeacherSet:
+    cfg = load_config(skill, root)
+    teacher: TeacherPolicy | TeacherSet = (
+        TeacherSet([_teacher(cfg) for _ in cfg.experts], cfg.experts) if cfg.experts else _teacher(cfg)
+    )
+    teacher.load_state_dict(load_file(str(skill_dir(skill, root) / "teacher.safetensors")))
+    return teacher.eval().requires_grad_(False)
+
+
+# --- composing a skill from per-object runs ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RouterOptions:
+    """How the router's data is gathered and fitted.
+
+    Attributes:
+        envs_per_object: parallel envs per (object, axis) while gathering.
+        steps: control steps gathered per (object, axis); envs auto-reset, so this covers many grasps.
+        foreign: fraction of envs in which a random *other* expert acts (states a wrong route leads to).
+        epochs, lr, batch: the cross-entropy fit.
+        holdout: fraction of envs whose states are held out to measure accuracy.
+    """
+
+    envs_per_object: int = 32
+    steps: int = 150
+    foreign: float = 0.25
+    epochs: int = 30
+    lr: float = 1e-3
+    batch: int = 1024
+    holdout: float = 0.2
+    hidden: tuple[int, ...] = (128, 64)
+    threads: int = 2
+    seed: int = 0
+
+
+def _check_compatible(configs: dict[str, SkillConfig]) -> SkillConfig:
+    first_name, first = next(iter(configs.items()))
+    for name, cfg in configs.items():
+        for key in ("skill", "axes", "control_hz", "action_scale", "joint_lower", "joint_upper", "obs"):
+            if getattr(cfg, key) != getattr(first, key):
+                raise ValueError(f"expert {name!r} differs from {first_name!r} in {key}: the router needs one contract")
+        for key in ("latent_dim", "priv_dim", "head_hidden", "adapt_hidden", "encoder_hidden"):
+            if getattr(cfg, key) != getattr(first, key):
+                raise ValueError(f"expert {name!r} differs from {first_name!r} in {key}")
+        if cfg.experts:
+            raise ValueError(f"expert {name!r} is itself a set of experts; compose from single-policy runs")
+    return first
+
+
+def gather_router_data(
+    mixture: ExpertMixture, skill: str, axes: Sequence[str], opts: RouterOptions
+) -> tuple[Tensor, Tensor, Tensor]:
+    """``(obs, label, is_holdout)`` from rollouts on every expert's object and axis."""
+    from tqdm import tqdm
+
+    from services.copilot_server.envs import sim_config
+    from sim.envs.inhand import InHandVecEnv
+
+    rng = np.random.default_rng(opts.seed)
+    n, k = opts.envs_per_object, len(mixture.names)
+    obs_l, lab_l, hold_l = [], [], []
+    jobs = [(i, name, axis) for i, name in enumerate(mixture.names) for axis in axes]
+    bar = tqdm(total=len(jobs) * opts.steps, unit="step", desc="router data")
+    for j, (label, name, axis) in enumerate(jobs):
+        preset = "hold" if skill == "hold" else f"rotate_{axis}"
+        env = InHandVecEnv(sim_config(skill, name, preset, n, opts.threads, 50_000 + opts.seed * 100 + j))
+        obs = env.reset()
+        actor = np.full(n, label)
+        foreign = rng.uniform(size=n) < opts.foreign
+        actor[foreign] = (label + rng.integers(1, k, size=int(foreign.sum()))) % k
+        holdout = rng.uniform(size=n) < opts.holdout
+        for _ in range(opts.steps):
+            o = torch.from_numpy(obs["policy"])
+            obs_l.append(o)
+            lab_l.append(torch.full((n,), label))
+            hold_l.append(torch.from_numpy(holdout))
+            with torch.inference_mode():
+                acts = torch.stack([e(o) for e in mixture.experts])[torch.from_numpy(actor), torch.arange(n)]
+            obs, *_ = env.step(acts.clamp(-1, 1).numpy())
+            bar.update(1)
+        env.close()
+    bar.close()
+    return torch.cat(obs_l), torch.cat(lab_l), torch.cat(hold_l)
+
+
+def fit_router(mixture: ExpertMixture, obs: Tensor, labels: Tensor, holdout: Tensor, opts: RouterOptions) -> dict:
+    """Cross-entropy on the training split; returns per-object held-out accuracy."""
+    train_o, train_y = obs[~holdout], labels[~holdout]
+    mixture.router_normalizer.train()
+    mixture.router_normalizer.update(train_o)  # type: ignore[operator]
+    mixture.router_normalizer.eval()
+    optim = torch.optim.Adam(mixture.router.parameters(), lr=opts.lr)
+    gen = torch.Generator().manual_seed(opts.seed)
+    for _ in range(opts.epochs):
+        perm = torch.randperm(len(train_o), generator=gen)
+        for i in range(0, len(perm), opts.batch):
+            idx = perm[i : i + opts.batch]
+            loss = nn.functional.cross_entropy(mixture.logits(train_o[idx]), train_y[idx])
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
+    with torch.no_grad():
+        pred = mixture.route(obs[holdout])
+        truth = labels[holdout]
+    acc = {
+        name: round(float((pred[truth == i] == i).float().mean()), 4) if bool((truth == i).any()) else None
+        for i, name in enumerate(mixture.names)
+    }
+    return {"holdout_accuracy": acc, "train_states": int(len(train_o)), "holdout_states": int(holdout.sum())}
+
+
+def compose(skill: str, sources: dict[str, Path], out_root: Path, opts: RouterOptions = RouterOptions()) -> SkillConfig:
+    """Load each object's exported skill directory, train the router, write one skill under ``out_root``."""
+    t0 = time.time()
+    torch.manual_seed(opts.seed)
+    configs, students, teachers = {}, [], []
+    for name, src in sources.items():
+        if not (src / "config.json").is_file():
+            raise FileNotFoundError(f"expert {name!r}: {src} holds no config.json (pass the skill directory)")
+        cfg = SkillConfig.from_json(json.loads((src / "config.json").read_text()))
+        if cfg.skill != skill:
+            raise ValueError(f"expert {name!r} at {src} is a {cfg.skill!r} checkpoint, not {skill!r}")
+        configs[name] = cfg
+        st = _student(cfg)
+        st.load_state_dict(load_file(str(src / "student.safetensors")))
+        students.append(st.eval().requires_grad_(False))
+        te = _teacher(cfg)
+        te.load_state_dict(load_file(str(src / "teacher.safetensors")))
+        teachers.append(te.eval().requires_grad_(False))
+    base = _check_compatible(configs)
+    names = list(sources)
+    mixture = ExpertMixture(students, names, opts.hidden)
+    data = gather_router_data(mixture, skill, base.axes, opts)
+    router = fit_router(mixture, *data, opts) | {"options": opts.__dict__ | {"hidden": list(opts.hidden)}}
+    mixture.eval().requires_grad_(False)
+    out = skill_dir(skill, out_root)
+    out.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in mixture.state_dict().items()}, str(out / "student.safetensors"))
+    teacher_set = TeacherSet(teachers, names)
+    save_file({k: v.contiguous() for k, v in teacher_set.state_dict().items()}, str(out / "teacher.safetensors"))
+    srcs = " ".join(f"--expert {n}={p}" for n, p in sources.items())
+    record: dict[str, Any] = {
+        "command": f"dexmode train copilot-experts --skill {skill} {srcs} --seed {opts.seed}",
+        "seed": opts.seed,
+        "objects": names,
+        "router": router | {"wall_s": round(time.time() - t0, 1)},
+        "experts": {
+            n: {"source": str(p), "checkpoint_id": configs[n].checkpoint_id, **configs[n].training}
+            for n, p in sources.items()
+        },
+        "wall_s": round(sum(float(c.training.get("wall_s", 0.0)) for c in configs.values()) + time.time() - t0, 1),
+    }
+    cfg = replace(
+        base,
+        experts=tuple(names),
+        router_hidden=tuple(opts.hidden),
+        checkpoint_id=f"{skill}-{file_digest(out / 'student.safetensors')}",
+        training=record,
+    )
+    (out / "config.json").write_text(json.dumps(cfg.to_json(), indent=2) + "\n")
+    return cfg

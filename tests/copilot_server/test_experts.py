@@ -1,0 +1,146 @@
+"""Per-object experts behind a router: routing semantics, composing real tiny runs, serving and evaluating them."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from services.common.types import HandObservation
+from services.copilot_server.checkpoint import SkillConfig, load_config
+from services.copilot_server.engine import CopilotEngine
+from services.copilot_server.evaluate import EvalOptions, run_eval
+from services.copilot_server.experts import (
+    ExpertMixture,
+    RouterOptions,
+    TeacherSet,
+    compose,
+    load_student_policy,
+    load_teacher_policy,
+)
+from services.copilot_server.policy import StudentPolicy
+from services.copilot_server.train import TrainOptions, run
+
+
+def _students(k: int, obs_dim: int = 20) -> list[StudentPolicy]:
+    torch.manual_seed(0)
+    return [StudentPolicy(obs_dim, 4, 3, (8,), (8,)).eval() for _ in range(k)]
+
+
+def test_each_row_gets_the_action_of_the_expert_its_route_names() -> None:
+    experts = _students(3)
+    mix = ExpertMixture(experts, ["a", "b", "c"], (16,)).eval()
+    obs = torch.randn(64, 20) * 3
+    with torch.no_grad():
+        route = mix.route(obs)
+        out = mix(obs)
+        by_hand = torch.stack([experts[int(k)](o[None])[0] for k, o in zip(route, obs, strict=True)])
+        single = torch.cat([mix(o[None]) for o in obs])  # the serving path (one row, one expert)
+    assert len(set(route.tolist())) > 1, "the random router should spread these inputs over experts"
+    torch.testing.assert_close(out, by_hand)
+    torch.testing.assert_close(single, out)
+
+
+def test_a_mixture_needs_matching_experts() -> None:
+    with pytest.raises(ValueError, match="≥ 2 experts"):
+        ExpertMixture(_students(1), ["a"])
+    with pytest.raises(ValueError, match="obs_dim"):
+        ExpertMixture([*_students(1, 20), *_students(1, 21)], ["a", "b"])
+
+
+@pytest.fixture(scope="module")
+def expert_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Two real (tiny) per-object runs, exported the way ``dexmode train copilot --object X --out`` does."""
+    root = tmp_path_factory.mktemp("experts")
+    out = {}
+    for k, obj in enumerate(("pingpong", "apple")):
+        opts = TrainOptions(
+            skill="rotate",
+            objects=obj,
+            teacher_steps=24 * 4,
+            student_steps=16 * 4,
+            num_envs=4,
+            threads=1,
+            seed=k,
+            run_dir=root / f"run_{obj}",
+            checkpoint_root=root / f"ckpt_{obj}",
+        )
+        run(opts)
+        out[obj] = root / f"ckpt_{obj}" / "rotate"
+    return out
+
+
+@pytest.fixture(scope="module")
+def composed(expert_runs: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, SkillConfig]:
+    root = tmp_path_factory.mktemp("composed")
+    cfg = compose("rotate", expert_runs, root, RouterOptions(envs_per_object=4, steps=30, epochs=40, threads=1))
+    return root, cfg
+
+
+def test_composed_skill_records_its_experts_and_recognises_the_object(composed: tuple[Path, SkillConfig]) -> None:
+    root, cfg = composed
+    assert cfg.experts == ("pingpong", "apple") and cfg.axes == ("z+", "z-")
+    on_disk = load_config("rotate", root)
+    assert on_disk.experts == cfg.experts and on_disk.checkpoint_id == cfg.checkpoint_id
+    assert set(on_disk.training["experts"]) == {"pingpong", "apple"}
+    assert on_disk.training["command"].startswith("dexmode train copilot-experts --skill rotate")
+    # a 40 mm ball and an 80 mm apple sit in visibly different grasps: held-out states are told apart
+    acc = on_disk.training["router"]["holdout_accuracy"]
+    assert acc["pingpong"] >= 0.95 and acc["apple"] >= 0.95, acc
+    policy, _ = load_student_policy("rotate", root)
+    teacher = load_teacher_policy("rotate", root)
+    assert isinstance(policy, ExpertMixture) and isinstance(teacher, TeacherSet)
+    with pytest.raises(ValueError, match="no expert for object 'tennis'"):
+        teacher.for_object("tennis")
+
+
+def test_engine_serves_a_composed_skill_like_any_other(composed: tuple[Path, SkillConfig]) -> None:
+    root, cfg = composed
+    engine = CopilotEngine.from_checkpoints(root)
+    sk = engine.skills["rotate"]
+    assert isinstance(sk.policy, ExpertMixture)
+    q = np.full(22, 0.3, dtype=np.float32)
+    obs = HandObservation("right", q, q, np.zeros(30, dtype=np.float32), skill="rotate", axis="z+")
+    stream = engine.open_stream()
+    for _ in range(4):
+        cmd = engine.step(stream, obs)
+        assert cmd.target.shape == (22,) and np.isfinite(cmd.target).all()
+        assert cmd.checkpoint_id == cfg.checkpoint_id
+    engine.close_stream(stream)
+
+
+def test_eval_reports_routing_and_tells_the_teacher_the_object(composed: tuple[Path, SkillConfig]) -> None:
+    root, _ = composed
+    res = run_eval(
+        EvalOptions(skill="rotate", trials=2, objects=("pingpong", "apple"), seconds=1.0, threads=1, root=root),
+        out=root / "eval.json",
+    )
+    assert {"policy", "teacher", "baseline", "routing"} <= set(res)
+    assert set(res["routing"]) == {"pingpong", "apple"}
+    assert all(0.0 <= r["own_expert_rate"] <= 1.0 for r in res["routing"].values())
+    assert json.loads((root / "eval.json").read_text())["routing"] == res["routing"]
+
+
+def test_compose_refuses_experts_with_different_contracts(expert_runs: dict[str, Path], tmp_path: Path) -> None:
+    odd = tmp_path / "odd"
+    odd.mkdir()
+    for f in ("student.safetensors", "teacher.safetensors"):
+        (odd / f).write_bytes((expert_runs["apple"] / f).read_bytes())
+    cfg = load_config("rotate", expert_runs["apple"].parent)
+    (odd / "config.json").write_text(json.dumps(replace(cfg, action_scale=0.5).to_json()))
+    with pytest.raises(ValueError, match="action_scale"):
+        compose("rotate", {"pingpong": expert_runs["pingpong"], "apple": odd}, tmp_path / "out")
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        compose("rotate", {"pingpong": expert_runs["pingpong"], "apple": tmp_path}, tmp_path / "out")
+
+
+def test_cli_rejects_a_malformed_expert_argument(tmp_path: Path) -> None:
+    from services.copilot_server.cli import train_app
+
+    result = CliRunner().invoke(train_app, ["copilot-experts", "--expert", "pingpong", "--out", str(tmp_path)])
+    assert result.exit_code != 0 and "NAME=SKILL_DIR" in result.output
