@@ -62,6 +62,7 @@ _MOUNTS: list[tuple[str, str, str, str, str]] = [
     ("root", "vla", "services.vla_server.cli", "ping_app", "VLA client tools."),
     ("root", "copilot", "services.copilot_server.cli", "ping_app", "Copilot client tools."),
     ("train", "copilot", "services.copilot_server.cli", "train_app", "Train an IMCopilot skill."),
+    ("train", "copilot-experts", "services.copilot_server.cli", "experts_app", "Join per-object copilot runs."),
     ("eval", "copilot", "services.copilot_server.cli", "eval_app", "Evaluate IMCopilot skills."),
 ]
 _PARENTS: dict[str, typer.Typer] = {"root": app, "serve": serve_app}

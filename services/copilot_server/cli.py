@@ -18,6 +18,7 @@ from pathlib import Path
 import typer
 
 train_app = typer.Typer(help="Train an IMCopilot skill (PPO teacher, then the distilled student).")
+experts_app = typer.Typer(help="Join per-object IMCopilot runs into one skill behind a router.")
 eval_app = typer.Typer(help="Evaluate an IMCopilot skill: the Table-I analog per object.")
 serve_app = typer.Typer(help="Serve the IMCopilot skills over gRPC (dexmode.v1.CopilotService).")
 ping_app = typer.Typer(help="Talk to a running copilot server.", no_args_is_help=True)
@@ -60,7 +61,7 @@ def train(
     run(opts)
 
 
-@train_app.command("copilot-experts")
+@experts_app.command("copilot-experts")
 def train_experts(
     skill: str = typer.Option("rotate", help="the skill the experts were trained for"),
     expert: list[str] = typer.Option(..., help="NAME=SKILL_DIR, one per object, e.g. pingpong=runs/pp/ckpt/rotate"),

@@ -140,7 +140,10 @@ def test_compose_refuses_experts_with_different_contracts(expert_runs: dict[str,
 
 
 def test_cli_rejects_a_malformed_expert_argument(tmp_path: Path) -> None:
-    from services.copilot_server.cli import train_app
+    from dexmode.cli import app
 
-    result = CliRunner().invoke(train_app, ["copilot-experts", "--expert", "pingpong", "--out", str(tmp_path)])
+    result = CliRunner().invoke(app, ["train", "copilot-experts", "--expert", "pingpong", "--out", str(tmp_path)])
     assert result.exit_code != 0 and "NAME=SKILL_DIR" in result.output
+    # the per-object runs it joins are still trained by the plain command
+    result = CliRunner().invoke(app, ["train", "copilot", "--help"])
+    assert result.exit_code == 0 and "--init-from" in result.output
