@@ -40,8 +40,12 @@ def train(
         None, help="warm-start the teacher from an exported teacher.safetensors (or a skill dir holding one)"
     ),
     out: Path = typer.Option(None, help="checkpoint root to export into (default: the shipped checkpoints)"),
+    student_train_head: bool = typer.Option(
+        False, "--student-train-head", help="distillation also trains the copied action head (behaviour cloning)"
+    ),
 ) -> None:
     """Train ``skill``; writes CSV + TensorBoard metrics (each reward term) and the shipped checkpoint."""
+    from services.copilot_server.student import StudentConfig
     from services.copilot_server.train import TrainOptions, run
 
     opts = TrainOptions(
@@ -57,6 +61,7 @@ def train(
         run_dir=run_dir,
         checkpoint_root=out,
         init_teacher=(init_from / "teacher.safetensors" if init_from and init_from.is_dir() else init_from),
+        student=StudentConfig(train_head=student_train_head),
     )
     run(opts)
 

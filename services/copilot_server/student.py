@@ -5,7 +5,8 @@ visited state with its latent ``z = enc(e)`` and its action. Loss::
 
     L = ‖adapt(o) − z‖² + β·‖head(o, adapt(o)) − head(o, z)‖²
 
-The head and the observation normalizer are the teacher's, frozen; only ``adapt`` learns.
+The head and the observation normalizer are the teacher's, frozen; only ``adapt`` learns (unless
+``train_head``: then the copied head also learns from the action term, DAgger behaviour cloning).
 
 rsl_rl's ``Distillation`` does not fit here: it behaviour-clones the teacher's actions through a fresh student
 network and has no latent target, so the latent regression (and the frozen shared head) live in this file.
@@ -37,6 +38,10 @@ class StudentConfig:
     minibatch: int = 2048
     teacher_mix_until: float = 0.2
     """Fraction of the run during which the teacher's action is executed with decaying probability."""
+    train_head: bool = False
+    """Also train the (copied) action head on the action loss, DAgger behaviour cloning on top of the latent
+    regression: for objects whose latent the observation cannot pin down (the apple's mass and CoM), the head
+    learns the action that suits every object the observation could be."""
     policy_group: str = "policy"
     privileged_group: str = "privileged"
 
@@ -50,7 +55,11 @@ class StudentTrainer:
     def __init__(self, env: VecEnv, teacher: TeacherPolicy, cfg: StudentConfig, run_dir: Path) -> None:
         self.env, self.teacher, self.cfg, self.run_dir = env, teacher.eval().requires_grad_(False), cfg, run_dir
         self.student = StudentPolicy.from_teacher(teacher, cfg.adapt_hidden)
-        self.optim = torch.optim.Adam(self.student.adapt.parameters(), lr=cfg.learning_rate)
+        params = list(self.student.adapt.parameters())
+        if cfg.train_head:
+            self.student.head.requires_grad_(True)
+            params += list(self.student.head.parameters())
+        self.optim = torch.optim.Adam(params, lr=cfg.learning_rate)
         self.env_steps = 0
         self.state_path = run_dir / "student_state.pt"
 
@@ -73,7 +82,7 @@ class StudentTrainer:
     def loss(self, obs: torch.Tensor, priv: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         with torch.no_grad():
             z = self.teacher.latent(priv)
-            a_teacher = self.student.act_with_latent(obs, z)
+            a_teacher = self.teacher(obs, priv)  # the teacher's own head: the student's may be training
         z_hat = self.student.latent(obs)
         latent_loss = (z_hat - z).pow(2).mean()
         action_loss = (self.student.act_with_latent(obs, z_hat) - a_teacher).pow(2).mean()

@@ -114,7 +114,8 @@ class Exporter:
             {
                 "command": f"dexmode train copilot --skill {self.opts.skill} --object {self.opts.objects} "
                 f"--steps {self.opts.teacher_steps} --student-steps {self.opts.student_steps} --seed {self.opts.seed}"
-                + (f" --init-from {self.opts.init_teacher}" if self.opts.init_teacher else ""),
+                + (f" --init-from {self.opts.init_teacher}" if self.opts.init_teacher else "")
+                + (" --student-train-head" if self.opts.student.train_head else ""),
                 "seed": self.opts.seed,
                 "objects": list(self.spec.objects),
                 "num_envs": self.opts.num_envs,

@@ -79,3 +79,27 @@ def test_warm_start_loads_the_exported_actor_and_warms_the_critic_first(tmp_path
     assert "--init-from" in cfg["training"]["command"]
     with (tmp_path / "b" / "teacher.csv").open() as f:
         assert float(next(csv.DictReader(f))["lr"]) == base.teacher.learning_rate
+
+
+def test_distillation_trains_the_head_only_when_asked(tmp_path: Path) -> None:
+    """Default: only ``adapt`` learns (the head is the teacher's). ``train_head``: the head learns as well."""
+    from services.copilot_server.envs import make_env
+    from services.copilot_server.metrics import MetricsLog
+    from services.copilot_server.student import StudentConfig, StudentTrainer
+    from services.copilot_server.teacher import TeacherConfig, TeacherTrainer
+
+    torch.manual_seed(0)
+    env, _ = make_env("rotate", "tennis", 4, 1, 0)
+    teacher = TeacherTrainer(env, TeacherConfig(), tmp_path / "t").deterministic()
+    ref = {k: v.clone() for k, v in teacher.head.state_dict().items()}
+    heads = {}
+    for train_head in (False, True):
+        cfg = StudentConfig(train_head=train_head, rollout_steps=8, minibatch=16)
+        trainer = StudentTrainer(env, teacher, cfg, tmp_path / str(train_head))
+        log = MetricsLog(tmp_path / f"s{train_head}.csv", prefix="student/")
+        trainer.learn(8 * 4 * 2, log)
+        log.close()
+        heads[train_head] = trainer.student.head.state_dict()
+    assert all(torch.equal(heads[False][k], ref[k]) for k in ref), "the default student changed the teacher's head"
+    assert any(not torch.equal(heads[True][k], ref[k]) for k in ref), "train_head left the head untouched"
+    assert all(torch.equal(teacher.head.state_dict()[k], ref[k]) for k in ref), "the teacher itself must not train"
