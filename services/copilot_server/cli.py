@@ -30,7 +30,9 @@ def train(
     object_: str = typer.Option("all", "--object", help="pingpong | tennis | apple | all (one policy across them)"),
     steps: int = typer.Option(20_000_000, help="teacher env-steps (PPO)"),
     student_steps: int = typer.Option(2_000_000, help="student env-steps (distillation); 0 skips the student"),
-    phase: str = typer.Option("both", help="teacher | student | both"),
+    phase: str = typer.Option(
+        "both", help="teacher | student | both | student-rl (PPO fine-tuning of the student in --init-from DIR)"
+    ),
     resume: bool = typer.Option(False, "--resume/--fresh", help="continue from the run's last checkpoint"),
     num_envs: int = typer.Option(256, help="parallel environments"),
     threads: int = typer.Option(2, help="env worker threads"),
@@ -43,10 +45,22 @@ def train(
     student_train_head: bool = typer.Option(
         False, "--student-train-head", help="distillation also trains the copied action head (behaviour cloning)"
     ),
+    lr: float = typer.Option(None, help="PPO learning rate (default 5e-4; 1e-4 for student-rl)"),
+    init_std: float = typer.Option(None, help="initial action noise std (default 0.4; 0.15 for student-rl)"),
 ) -> None:
     """Train ``skill``; writes CSV + TensorBoard metrics (each reward term) and the shipped checkpoint."""
     from services.copilot_server.student import StudentConfig
+    from services.copilot_server.teacher import TeacherConfig
     from services.copilot_server.train import TrainOptions, run
+
+    if phase not in ("teacher", "student", "both", "student-rl"):
+        raise typer.BadParameter(f"unknown phase {phase!r}", param_hint="--phase")
+    rl = phase == "student-rl"
+    teacher_cfg = TeacherConfig(
+        student_actor=rl,
+        learning_rate=lr if lr is not None else (1e-4 if rl else 5e-4),
+        init_std=init_std if init_std is not None else (0.15 if rl else 0.4),
+    )
 
     opts = TrainOptions(
         skill=skill,
@@ -60,7 +74,11 @@ def train(
         seed=seed,
         run_dir=run_dir,
         checkpoint_root=out,
-        init_teacher=(init_from / "teacher.safetensors" if init_from and init_from.is_dir() else init_from),
+        init_teacher=None
+        if rl
+        else (init_from / "teacher.safetensors" if init_from and init_from.is_dir() else init_from),
+        init_student=init_from if rl else None,
+        teacher=teacher_cfg,
         student=StudentConfig(train_head=student_train_head),
     )
     run(opts)

@@ -81,6 +81,61 @@ class LatentMLPModel(MLPModel):
         return self.obs_dim
 
 
+class AdaptMLPModel(MLPModel):
+    """rsl_rl ``MLPModel`` shaped like the student, ``head([norm(o) ‖ adapt(norm(o))])``, on the plain observation.
+
+    For PPO fine-tuning of a distilled student on its own observations (no privileged input): where the
+    observation cannot pin the teacher's latent down (the apple's mass and pose under the fingers), the student
+    drops what the teacher holds, and RL on the student's own inputs recovers it. The normalizer stays the
+    distilled student's (its head was trained on those statistics).
+    """
+
+    def __init__(
+        self,
+        obs: TensorDict,
+        obs_groups: dict[str, list[str]],
+        obs_set: str,
+        output_dim: int,
+        hidden_dims: tuple[int, ...] | list[int] = (256, 128),
+        activation: str = "elu",
+        obs_normalization: bool = True,
+        distribution_cfg: dict | None = None,
+        latent_dim: int = 8,
+        adapt_dims: tuple[int, ...] | list[int] = (256, 128),
+    ) -> None:
+        super().__init__(
+            obs, obs_groups, obs_set, output_dim, hidden_dims, activation, obs_normalization, distribution_cfg
+        )
+        self.latent_dim = latent_dim
+        self.adapt = MLP(self.obs_dim, latent_dim, adapt_dims, activation, last_activation="tanh")
+        out = self.distribution.input_dim if self.distribution is not None else output_dim
+        self.mlp = MLP(self.obs_dim + latent_dim, out, hidden_dims, activation)
+        if self.distribution is not None:
+            self.distribution.init_mlp_weights(self.mlp)
+
+    def get_latent(self, obs: TensorDict, masks: Tensor | None = None, hidden_state: object = None) -> Tensor:
+        x = super().get_latent(obs, masks, hidden_state)
+        return torch.cat([x, self.adapt(x)], dim=-1)
+
+    def update_normalization(self, obs: TensorDict) -> None:
+        """Frozen: the statistics are the distilled student's."""
+
+    def load_student(self, student: StudentPolicy) -> None:
+        self.obs_normalizer.load_state_dict(student.obs_normalizer.state_dict())
+        self.adapt.load_state_dict(student.adapt.state_dict())
+        self.mlp.load_state_dict(student.head.state_dict())
+
+    def to_student(self) -> StudentPolicy:
+        """A frozen deterministic :class:`StudentPolicy` with this actor's weights."""
+        head_hidden = [m.out_features for m in self.mlp if isinstance(m, nn.Linear)][:-1]
+        adapt_hidden = [m.out_features for m in self.adapt if isinstance(m, nn.Linear)][:-1]
+        out = StudentPolicy(self.obs_dim, self.latent_dim, self.mlp[-1].out_features, head_hidden, adapt_hidden)
+        out.obs_normalizer.load_state_dict(self.obs_normalizer.state_dict())
+        out.adapt.load_state_dict(self.adapt.state_dict())
+        out.head.load_state_dict(self.mlp.state_dict())
+        return out.eval().requires_grad_(False)
+
+
 class StudentPolicy(nn.Module):
     """Deployable policy: ``Δθ = head([norm(o) ‖ adapt(norm(o))])``, deterministic, no privileged input.
 

@@ -44,30 +44,45 @@ class TeacherConfig:
     max_grad_norm: float = 1.0
     policy_group: str = "policy"
     privileged_group: str = "privileged"
+    student_actor: bool = False
+    """PPO on a student-shaped actor (``AdaptMLPModel``, plain observation only) instead of the privileged teacher:
+    RL fine-tuning of a distilled student. The critic keeps the privileged input."""
+    adapt_hidden: tuple[int, ...] = (256, 128)
+
+    def _actor_cfg(self) -> dict[str, Any]:
+        dist = {"class_name": "GaussianDistribution", "init_std": self.init_std, "std_type": "scalar"}
+        if self.student_actor:
+            return {
+                "class_name": "services.copilot_server.policy:AdaptMLPModel",
+                "hidden_dims": list(self.actor_hidden),
+                "activation": "elu",
+                "obs_normalization": True,
+                "latent_dim": self.latent_dim,
+                "adapt_dims": list(self.adapt_hidden),
+                "distribution_cfg": dist,
+            }
+        return {
+            "class_name": "services.copilot_server.policy:LatentMLPModel",
+            "hidden_dims": list(self.actor_hidden),
+            "activation": "elu",
+            "obs_normalization": True,
+            "privileged_group": self.privileged_group,
+            "latent_dim": self.latent_dim,
+            "encoder_dims": list(self.encoder_hidden),
+            "distribution_cfg": dist,
+        }
 
     def rsl_rl_cfg(self) -> dict[str, Any]:
         """The rsl_rl v5 train config (``obs_groups`` map rsl_rl's sets to the env's groups)."""
+        actor_groups = [self.policy_group] if self.student_actor else [self.policy_group, self.privileged_group]
         return {
             "num_steps_per_env": self.num_steps_per_env,
             "save_interval": 10**9,  # we save ourselves
             "obs_groups": {
-                "actor": [self.policy_group, self.privileged_group],
+                "actor": actor_groups,
                 "critic": [self.policy_group, self.privileged_group],
             },
-            "actor": {
-                "class_name": "services.copilot_server.policy:LatentMLPModel",
-                "hidden_dims": list(self.actor_hidden),
-                "activation": "elu",
-                "obs_normalization": True,
-                "privileged_group": self.privileged_group,
-                "latent_dim": self.latent_dim,
-                "encoder_dims": list(self.encoder_hidden),
-                "distribution_cfg": {
-                    "class_name": "GaussianDistribution",
-                    "init_std": self.init_std,
-                    "std_type": "scalar",
-                },
-            },
+            "actor": self._actor_cfg(),
             "critic": {
                 "class_name": "MLPModel",
                 "hidden_dims": list(self.critic_hidden),

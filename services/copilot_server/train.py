@@ -11,6 +11,7 @@ so intermediate checkpoints can be committed while the run continues.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass
@@ -46,6 +47,8 @@ class TrainOptions:
     """Warm-start the teacher's actor from this exported ``teacher.safetensors`` (fresh critic)."""
     critic_warmup: int = 20
     """Critic-only iterations after a warm start."""
+    init_student: Path | None = None
+    """``phase="student-rl"``: the skill directory whose distilled student PPO fine-tunes."""
     teacher: TeacherConfig = TeacherConfig()
     student: StudentConfig = StudentConfig()
 
@@ -134,6 +137,52 @@ class Exporter:
         (self.dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2) + "\n")
 
 
+def student_rl(opts: TrainOptions, env: Any, run_dir: Path) -> None:
+    """PPO fine-tuning of a distilled student on its own observations (asymmetric critic, fresh).
+
+    Reads the student, teacher and config of ``opts.init_student``; writes the same three files under
+    ``opts.checkpoint_root/<skill>`` with the fine-tuned student and the record extended by ``student_rl_*``.
+    """
+    import shutil
+
+    from services.copilot_server.experts import load_student_policy
+
+    src = opts.init_student
+    if src is None or not (src / "student.safetensors").is_file():
+        raise ValueError(f"--phase student-rl needs --init-from a skill directory with a student; got {src}")
+    student, cfg = load_student_policy(src.name, src.parent)
+    if cfg.experts:
+        raise ValueError(f"{src} is a set of experts; fine-tune each expert's own directory")
+    trainer = TeacherTrainer(env, opts.teacher, run_dir)
+    resumed = opts.resume and trainer.load()
+    if not resumed:
+        trainer.actor.load_student(student)  # type: ignore[attr-defined]
+    out = skill_dir(opts.skill, opts.checkpoint_root or CHECKPOINT_ROOT)
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.time()
+
+    def export(t: TeacherTrainer) -> None:
+        save_file(_state_dict(t.actor.to_student()), str(out / "student.safetensors"))  # type: ignore[attr-defined]
+        if (src / "teacher.safetensors").is_file() and src.resolve() != out.resolve():
+            shutil.copy(src / "teacher.safetensors", out / "teacher.safetensors")
+        record = dict(cfg.training) | {
+            "student_rl_env_steps": t.env_steps,
+            "student_rl_wall_s": round(time.time() - started, 1),
+            "student_rl_source": str(src),
+            "student_rl_cfg": opts.teacher.to_json(),
+            "student_rl_command": f"dexmode train copilot --skill {opts.skill} --object {opts.objects} --phase "
+            f"student-rl --steps {opts.teacher_steps} --init-from {src} --seed {opts.seed}",
+        }
+        record["wall_s"] = round(float(cfg.training.get("wall_s", 0.0)) + record["student_rl_wall_s"], 1)
+        cid = f"{opts.skill}-{file_digest(out / 'student.safetensors')}"
+        new = dataclasses.replace(cfg, checkpoint_id=cid, training=record)
+        (out / "config.json").write_text(json.dumps(new.to_json(), indent=2) + "\n")
+
+    log = MetricsLog(run_dir / "student_rl.csv", prefix="student_rl/")
+    trainer.learn(opts.teacher_steps, log, on_checkpoint=export, critic_warmup=0 if resumed else opts.critic_warmup)
+    log.close()
+
+
 def run(opts: TrainOptions) -> None:
     """Train ``opts.skill`` (teacher, student or both) and export the shipped checkpoint."""
     torch.set_num_threads(1)  # the env's worker threads own the cores; the MLPs are small
@@ -141,6 +190,9 @@ def run(opts: TrainOptions) -> None:
     run_dir = opts.run_dir or REPO / "runs" / "copilot" / opts.skill
     run_dir.mkdir(parents=True, exist_ok=True)
     env, spec = make_env(opts.skill, opts.objects, opts.num_envs, opts.threads, opts.seed)
+    if opts.phase == "student-rl":
+        student_rl(opts, env, run_dir)
+        return
     prior = 0.0
     wall_file = run_dir / "wall_s.json"
     if opts.resume and wall_file.is_file():

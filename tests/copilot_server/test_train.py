@@ -103,3 +103,28 @@ def test_distillation_trains_the_head_only_when_asked(tmp_path: Path) -> None:
     assert all(torch.equal(heads[False][k], ref[k]) for k in ref), "the default student changed the teacher's head"
     assert any(not torch.equal(heads[True][k], ref[k]) for k in ref), "train_head left the head untouched"
     assert all(torch.equal(teacher.head.state_dict()[k], ref[k]) for k in ref), "the teacher itself must not train"
+
+
+def test_student_rl_starts_from_the_distilled_student_and_exports_a_student(tmp_path: Path) -> None:
+    """PPO on the student's own observations: critic-only iterations leave it bit for bit, then it learns."""
+    from services.copilot_server.teacher import TeacherConfig
+
+    per_iter = 24 * 4
+    base = TrainOptions(skill="rotate", objects="tennis", teacher_steps=per_iter, student_steps=16 * 4, num_envs=4)
+    run(TrainOptions(**{**base.__dict__, "threads": 1, "run_dir": tmp_path / "a", "checkpoint_root": tmp_path / "src"}))
+    src = tmp_path / "src" / "rotate"
+    source = load_file(str(src / "student.safetensors"))
+    rl = {**base.__dict__, "phase": "student-rl", "init_student": src, "teacher": TeacherConfig(student_actor=True)}
+    run(TrainOptions(**{**rl, "critic_warmup": 1, "run_dir": tmp_path / "b", "checkpoint_root": tmp_path / "warm"}))
+    warm = load_file(str(tmp_path / "warm" / "rotate" / "student.safetensors"))
+    assert set(warm) == set(source) and all(torch.equal(warm[k], source[k]) for k in source)
+    rl_opts = {**rl, "teacher_steps": 3 * per_iter, "critic_warmup": 1}
+    run(TrainOptions(**{**rl_opts, "run_dir": tmp_path / "c", "checkpoint_root": tmp_path / "rl"}))
+    tuned = load_file(str(tmp_path / "rl" / "rotate" / "student.safetensors"))
+    assert any(not torch.equal(tuned[k], source[k]) for k in source)
+    assert all(torch.equal(tuned[k], source[k]) for k in source if k.startswith("obs_normalizer."))
+    cfg = json.loads((tmp_path / "rl" / "rotate" / "config.json").read_text())
+    assert cfg["training"]["student_rl_env_steps"] == 3 * per_iter and cfg["checkpoint_id"].startswith("rotate-")
+    assert (tmp_path / "rl" / "rotate" / "teacher.safetensors").is_file()
+    engine = CopilotEngine.from_checkpoints(tmp_path / "rl")
+    assert engine.skills["rotate"].config.checkpoint_id == cfg["checkpoint_id"]
