@@ -89,8 +89,8 @@ def train_experts(
     skill: str = typer.Option("rotate", help="the skill the experts were trained for"),
     expert: list[str] = typer.Option(..., help="NAME=SKILL_DIR, one per object, e.g. pingpong=runs/pp/ckpt/rotate"),
     out: Path = typer.Option(None, help="checkpoint root to write into (default: the shipped checkpoints)"),
-    steps: int = typer.Option(150, help="control steps of router data per object and axis"),
-    envs: int = typer.Option(32, help="parallel envs per object and axis while gathering"),
+    steps: int = typer.Option(50, help="control steps of router data per object and axis"),
+    envs: int = typer.Option(128, help="parallel envs (domain-randomization draws) per object and axis"),
     threads: int = typer.Option(2),
     seed: int = typer.Option(0),
 ) -> None:

@@ -127,14 +127,16 @@ class RouterOptions:
 
     Attributes:
         envs_per_object: parallel envs per (object, axis) while gathering.
-        steps: control steps gathered per (object, axis); envs auto-reset, so this covers many grasps.
+        steps: control steps gathered per (object, axis). Many envs for few steps: the router must generalize
+            across domain-randomization draws (scale, mass, friction), and more draws beat longer rollouts
+            (held-out tennis accuracy 81 % with 32 envs × 150 steps, 97 % with 128 × 50).
         foreign: fraction of envs in which a random *other* expert acts (states a wrong route leads to).
         epochs, lr, batch: the cross-entropy fit.
         holdout: fraction of envs whose states are held out to measure accuracy.
     """
 
-    envs_per_object: int = 32
-    steps: int = 150
+    envs_per_object: int = 128
+    steps: int = 50
     foreign: float = 0.25
     epochs: int = 30
     lr: float = 1e-3
@@ -172,7 +174,7 @@ def gather_router_data(
     n, k = opts.envs_per_object, len(mixture.names)
     obs_l, lab_l, hold_l = [], [], []
     jobs = [(i, name, axis) for i, name in enumerate(mixture.names) for axis in axes]
-    bar = tqdm(total=len(jobs) * opts.steps, unit="step", desc="router data")
+    bar = tqdm(total=len(jobs) * opts.steps, unit="step", desc="router data", mininterval=2.0)
     for j, (label, name, axis) in enumerate(jobs):
         preset = "hold" if skill == "hold" else f"rotate_{axis}"
         env = InHandVecEnv(sim_config(skill, name, preset, n, opts.threads, 50_000 + opts.seed * 100 + j))
