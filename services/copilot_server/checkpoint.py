@@ -81,6 +81,8 @@ class SkillConfig:
     experts: tuple[str, ...] = ()
     """Per-object experts behind a router, in router order (``experts.py``); empty for a single policy."""
     router_hidden: tuple[int, ...] = ()
+    router_decay: float = 0.95
+    """Per-stream routing evidence decays by this per step (``ExpertMixture.evidence``)."""
     training: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:

@@ -89,7 +89,8 @@ def train_experts(
     skill: str = typer.Option("rotate", help="the skill the experts were trained for"),
     expert: list[str] = typer.Option(..., help="NAME=SKILL_DIR, one per object, e.g. pingpong=runs/pp/ckpt/rotate"),
     out: Path = typer.Option(None, help="checkpoint root to write into (default: the shipped checkpoints)"),
-    steps: int = typer.Option(50, help="control steps of router data per object and axis"),
+    steps: int = typer.Option(400, help="control steps of router data per object and axis (400: one 20 s episode)"),
+    rounds: int = typer.Option(2, help="data rounds: the experts drive round 0, the mixture itself the later ones"),
     envs: int = typer.Option(128, help="parallel envs (domain-randomization draws) per object and axis"),
     threads: int = typer.Option(2),
     seed: int = typer.Option(0),
@@ -106,7 +107,7 @@ def train_experts(
         if name in sources:
             raise typer.BadParameter(f"expert {name!r} given twice", param_hint="--expert")
         sources[name] = Path(path)
-    opts = RouterOptions(envs_per_object=envs, steps=steps, threads=threads, seed=seed)
+    opts = RouterOptions(envs_per_object=envs, steps=steps, rounds=rounds, threads=threads, seed=seed)
     try:
         cfg = compose(skill, sources, out or CHECKPOINT_ROOT, opts)
     except (FileNotFoundError, ValueError) as err:

@@ -80,10 +80,15 @@ class Skill:
         policy, cfg = load_student_policy(skill, root)
         return cls(cfg, policy)
 
-    def delta(self, obs_vec: Float[np.ndarray, " o"]) -> Float[np.ndarray, " a"]:
-        """Deterministic ``Δθ`` in [-1, 1] for one assembled observation."""
+    def delta(self, obs_vec: Float[np.ndarray, " o"], stream: HandStream | None = None) -> Float[np.ndarray, " a"]:
+        """Deterministic ``Δθ`` in [-1, 1] for one assembled observation (experts route by the stream's evidence)."""
         with torch.inference_mode():
-            out = self.policy(torch.from_numpy(obs_vec).unsqueeze(0))[0].numpy()
+            o = torch.from_numpy(obs_vec).unsqueeze(0)
+            if isinstance(self.policy, ExpertMixture) and stream is not None:
+                stream.evidence = self.policy.evidence(o, stream.evidence)
+                out = self.policy.act(o, stream.evidence.argmax(dim=-1))[0].numpy()
+            else:
+                out = self.policy(o)[0].numpy()
         return np.clip(out, -1.0, 1.0)
 
     def integrate(self, prev_target: np.ndarray, delta: np.ndarray) -> np.ndarray:
@@ -102,6 +107,8 @@ class HandStream:
         self.side: str | None = None
         self.key: tuple[str, str] | None = None
         self.steps: deque[np.ndarray] = deque(maxlen=history)
+        self.evidence: torch.Tensor | None = None
+        """An expert skill's routing evidence since the stream (or its skill/axis) began."""
         self.count = 0
 
     def push(self, features: np.ndarray, key: tuple[str, str], history: int) -> list[np.ndarray]:
@@ -109,6 +116,7 @@ class HandStream:
         if self.key != key or self.steps.maxlen != history:
             self.steps = deque([features] * history, maxlen=history)
             self.key = key
+            self.evidence = None
         else:
             self.steps.append(features)
         self.count += 1
@@ -170,7 +178,7 @@ class CopilotEngine:
         """One policy step on a stream: update its history, run the student, integrate the targets."""
         t0 = time.perf_counter()
         sk, obs_vec = self.observe(stream, obs)
-        return self._command(sk, obs, obs_vec, t0)
+        return self._command(sk, obs, obs_vec, t0, stream)
 
     def act(self, obs: HandObservation) -> HandCommand:
         """Stateless step: the history is this observation repeated."""
@@ -182,8 +190,10 @@ class CopilotEngine:
             sk, obs, assemble(spec, [feats] * spec.history, force_features(spec, obs.tactile), _axis(sk, obs.axis)), t0
         )
 
-    def _command(self, sk: Skill, obs: HandObservation, obs_vec: np.ndarray, t0: float) -> HandCommand:
-        delta = sk.delta(obs_vec)
+    def _command(
+        self, sk: Skill, obs: HandObservation, obs_vec: np.ndarray, t0: float, stream: HandStream | None = None
+    ) -> HandCommand:
+        delta = sk.delta(obs_vec, stream)
         target = sk.integrate(obs.prev_target, delta)
         elapsed = time.perf_counter() - t0
         STEPS.labels(sk.config.skill).inc()

@@ -56,12 +56,20 @@ def load_teacher(skill: str, root: Path | None = None) -> TeacherPolicy | Teache
 def student_controller(policy: StudentPolicy | ExpertMixture, routes: list[np.ndarray] | None = None) -> Controller:
     """The student's mean action; a mixture's route per env and step is appended to ``routes`` when given."""
 
+    evidence: list[torch.Tensor] = []  # a mixture routes each env by its evidence since the episode began
+
     def act(obs: dict[str, np.ndarray], env: Any) -> np.ndarray:
         o = torch.from_numpy(obs["policy"])
         with torch.inference_mode():
-            if routes is not None and isinstance(policy, ExpertMixture):
-                routes.append(policy.route(o).numpy())
-            return policy(o).numpy()
+            if not isinstance(policy, ExpertMixture):
+                return policy(o).numpy()
+            fresh = torch.from_numpy(env.episode_length_buf == 0)[:, None]
+            prior = torch.where(fresh, 0.0, evidence[0]) if evidence else None
+            evidence[:] = [policy.evidence(o, prior)]
+            route = evidence[0].argmax(dim=-1)
+            if routes is not None:
+                routes.append(route.numpy())
+            return policy.act(o, route).numpy()
 
     return act
 

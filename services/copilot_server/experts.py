@@ -42,9 +42,14 @@ class ExpertMixture(nn.Module):
     """Top-1 routed students; behaves like one :class:`StudentPolicy` (``forward(obs) -> Δθ``)."""
 
     def __init__(
-        self, experts: Sequence[StudentPolicy], names: Sequence[str], router_hidden: Sequence[int] = (128, 64)
+        self,
+        experts: Sequence[StudentPolicy],
+        names: Sequence[str],
+        router_hidden: Sequence[int] = (128, 64),
+        decay: float = 0.95,
     ) -> None:
         super().__init__()
+        self.decay = decay
         if len(experts) != len(names) or len(experts) < 2:
             raise ValueError(f"need ≥ 2 experts, one name each; got {len(experts)} experts, {len(names)} names")
         dims = {(e.obs_dim, e.num_actions) for e in experts}
@@ -62,12 +67,25 @@ class ExpertMixture(nn.Module):
     def route(self, obs: Float[Tensor, "b o"]) -> Int[Tensor, " b"]:
         return self.logits(obs).argmax(dim=-1)
 
-    def forward(self, obs: Float[Tensor, "b o"]) -> Float[Tensor, "b a"]:
-        k = self.route(obs)
+    def evidence(self, obs: Float[Tensor, "b o"], prior: Float[Tensor, "b k"] | None) -> Float[Tensor, "b k"]:
+        """Decayed sum of the router's log-probabilities over a stream: ``e_t = decay·e_{t−1} + log p(k | o_t)``.
+
+        The object does not change within a stream, so evidence accumulated over its steps routes far better
+        than one step alone (a grasp mid-turn can look like another object's); ``prior=None`` starts a stream.
+        """
+        logp = torch.log_softmax(self.logits(obs), dim=-1)
+        return logp if prior is None else self.decay * prior + logp
+
+    def act(self, obs: Float[Tensor, "b o"], route: Int[Tensor, " b"]) -> Float[Tensor, "b a"]:
+        """Each row's action from the expert ``route`` names."""
         if obs.shape[0] == 1:  # serving: run only the chosen expert
-            return self.experts[int(k)](obs)
+            return self.experts[int(route[0])](obs)
         out = torch.stack([e(obs) for e in self.experts])  # [K, B, A]
-        return out[k, torch.arange(obs.shape[0])]
+        return out[route, torch.arange(obs.shape[0])]
+
+    def forward(self, obs: Float[Tensor, "b o"]) -> Float[Tensor, "b a"]:
+        """One step with no stream history (``Act``): routed by this observation alone."""
+        return self.act(obs, self.route(obs))
 
 
 class TeacherSet(nn.Module):
@@ -98,7 +116,7 @@ def build_student(cfg: SkillConfig) -> StudentPolicy | ExpertMixture:
     """An untrained policy shaped like ``cfg`` (a plain student, or the experts and their router)."""
     if not cfg.experts:
         return _student(cfg)
-    return ExpertMixture([_student(cfg) for _ in cfg.experts], cfg.experts, cfg.router_hidden)
+    return ExpertMixture([_student(cfg) for _ in cfg.experts], cfg.experts, cfg.router_hidden, cfg.router_decay)
 
 
 def load_student_policy(skill: str, root: Path | None = None) -> tuple[StudentPolicy | ExpertMixture, SkillConfig]:
@@ -127,16 +145,22 @@ class RouterOptions:
 
     Attributes:
         envs_per_object: parallel envs per (object, axis) while gathering.
-        steps: control steps gathered per (object, axis). Many envs for few steps: the router must generalize
-            across domain-randomization draws (scale, mass, friction), and more draws beat longer rollouts
-            (held-out tennis accuracy 81 % with 32 envs × 150 steps, 97 % with 128 × 50).
+        steps: control steps per (object, axis): a whole episode, since the grasp changes as the object turns
+            (a router fitted on the first 2.5 s picked the right expert in only 48-69 % of the steps of 20 s
+            trials). Many envs as well: it must generalize across domain-randomization draws (held-out tennis
+            accuracy 81 % with 32 envs, 97 % with 128).
+        stride: record every ``stride``-th step (neighbouring steps are nearly the same state).
+        rounds: round 0 is driven by the experts; each later round by the mixture itself (router in the loop,
+            DAgger-style), so the router also learns the states its own choices lead to.
         foreign: fraction of envs in which a random *other* expert acts (states a wrong route leads to).
         epochs, lr, batch: the cross-entropy fit.
         holdout: fraction of envs whose states are held out to measure accuracy.
     """
 
     envs_per_object: int = 128
-    steps: int = 50
+    steps: int = 400
+    stride: int = 4
+    rounds: int = 2
     foreign: float = 0.25
     epochs: int = 30
     lr: float = 1e-3
@@ -162,9 +186,13 @@ def _check_compatible(configs: dict[str, SkillConfig]) -> SkillConfig:
 
 
 def gather_router_data(
-    mixture: ExpertMixture, skill: str, axes: Sequence[str], opts: RouterOptions
+    mixture: ExpertMixture, skill: str, axes: Sequence[str], opts: RouterOptions, round_: int = 0
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """``(obs, label, is_holdout)`` from rollouts on every expert's object and axis."""
+    """``(obs, label, is_holdout)`` from rollouts on every expert's object and axis.
+
+    Round 0: each env is driven by the object's own expert, or (a ``foreign`` fraction) by another one.
+    Later rounds: the mixture drives every env, routed by its current router.
+    """
     from tqdm import tqdm
 
     from services.copilot_server.envs import sim_config
@@ -174,27 +202,43 @@ def gather_router_data(
     n, k = opts.envs_per_object, len(mixture.names)
     obs_l, lab_l, hold_l = [], [], []
     jobs = [(i, name, axis) for i, name in enumerate(mixture.names) for axis in axes]
-    bar = tqdm(total=len(jobs) * opts.steps, unit="step", desc="router data", mininterval=2.0)
+    bar = tqdm(total=len(jobs) * opts.steps, unit="step", desc=f"router data, round {round_}", mininterval=2.0)
     for j, (label, name, axis) in enumerate(jobs):
         preset = "hold" if skill == "hold" else f"rotate_{axis}"
-        env = InHandVecEnv(sim_config(skill, name, preset, n, opts.threads, 50_000 + opts.seed * 100 + j))
+        seed = 50_000 + opts.seed * 1000 + round_ * 100 + j
+        env = InHandVecEnv(sim_config(skill, name, preset, n, opts.threads, seed))
         obs = env.reset()
         actor = np.full(n, label)
         foreign = rng.uniform(size=n) < opts.foreign
         actor[foreign] = (label + rng.integers(1, k, size=int(foreign.sum()))) % k
         holdout = rng.uniform(size=n) < opts.holdout
-        for _ in range(opts.steps):
+        ev = None
+        for t in range(opts.steps):
             o = torch.from_numpy(obs["policy"])
-            obs_l.append(o)
-            lab_l.append(torch.full((n,), label))
-            hold_l.append(torch.from_numpy(holdout))
+            if t % opts.stride == 0:
+                obs_l.append(o)
+                lab_l.append(torch.full((n,), label))
+                hold_l.append(torch.from_numpy(holdout))
             with torch.inference_mode():
-                acts = torch.stack([e(o) for e in mixture.experts])[torch.from_numpy(actor), torch.arange(n)]
+                if round_ > 0:  # routed the way a served stream is: by the evidence since its episode began
+                    fresh = torch.from_numpy(env.episode_length_buf == 0)
+                    ev = mixture.evidence(o, None if ev is None else torch.where(fresh[:, None], 0.0, ev))
+                    acts = mixture.act(o, ev.argmax(dim=-1))
+                else:
+                    acts = torch.stack([e(o) for e in mixture.experts])[torch.from_numpy(actor), torch.arange(n)]
             obs, *_ = env.step(acts.clamp(-1, 1).numpy())
             bar.update(1)
         env.close()
     bar.close()
     return torch.cat(obs_l), torch.cat(lab_l), torch.cat(hold_l)
+
+
+def _accuracy(names: Sequence[str], pred: Tensor, truth: Tensor) -> dict[str, float | None]:
+    """Per object: the fraction of its states routed to its own expert."""
+    return {
+        name: round(float((pred[truth == i] == i).float().mean()), 4) if bool((truth == i).any()) else None
+        for i, name in enumerate(names)
+    }
 
 
 def fit_router(mixture: ExpertMixture, obs: Tensor, labels: Tensor, holdout: Tensor, opts: RouterOptions) -> dict:
@@ -215,11 +259,7 @@ def fit_router(mixture: ExpertMixture, obs: Tensor, labels: Tensor, holdout: Ten
             optim.step()
     with torch.no_grad():
         pred = mixture.route(obs[holdout])
-        truth = labels[holdout]
-    acc = {
-        name: round(float((pred[truth == i] == i).float().mean()), 4) if bool((truth == i).any()) else None
-        for i, name in enumerate(mixture.names)
-    }
+    acc = _accuracy(mixture.names, pred, labels[holdout])
     return {"holdout_accuracy": acc, "train_states": int(len(train_o)), "holdout_states": int(holdout.sum())}
 
 
@@ -245,7 +285,16 @@ def compose(skill: str, sources: dict[str, Path], out_root: Path, opts: RouterOp
     names = list(sources)
     mixture = ExpertMixture(students, names, opts.hidden)
     data = gather_router_data(mixture, skill, base.axes, opts)
-    router = fit_router(mixture, *data, opts) | {"options": opts.__dict__ | {"hidden": list(opts.hidden)}}
+    router = fit_router(mixture, *data, opts)
+    for r in range(1, opts.rounds):  # the router in the loop: its own state distribution, then refit on all
+        mixture.eval()
+        new = gather_router_data(mixture, skill, base.axes, opts, round_=r)
+        with torch.no_grad():
+            pred = mixture.route(new[0])
+        router[f"round{r}_accuracy_before_refit"] = _accuracy(mixture.names, pred, new[1])
+        data = tuple(torch.cat([a, b]) for a, b in zip(data, new, strict=True))  # type: ignore[assignment]
+        router = fit_router(mixture, *data, opts) | {k: v for k, v in router.items() if k.startswith("round")}
+    router["options"] = opts.__dict__ | {"hidden": list(opts.hidden)}
     mixture.eval().requires_grad_(False)
     out = skill_dir(skill, out_root)
     out.mkdir(parents=True, exist_ok=True)

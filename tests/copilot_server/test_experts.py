@@ -78,7 +78,7 @@ def expert_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 @pytest.fixture(scope="module")
 def composed(expert_runs: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, SkillConfig]:
     root = tmp_path_factory.mktemp("composed")
-    cfg = compose("rotate", expert_runs, root, RouterOptions(envs_per_object=4, steps=30, epochs=40, threads=1))
+    cfg = compose("rotate", expert_runs, root, RouterOptions(envs_per_object=4, steps=40, stride=2, epochs=40, threads=1))
     return root, cfg
 
 
@@ -92,6 +92,8 @@ def test_composed_skill_records_its_experts_and_recognises_the_object(composed: 
     # a 40 mm ball and an 80 mm apple sit in visibly different grasps: held-out states are told apart
     acc = on_disk.training["router"]["holdout_accuracy"]
     assert acc["pingpong"] >= 0.95 and acc["apple"] >= 0.95, acc
+    # round 1 is driven by the mixture itself; its accuracy is measured before the router refits on it
+    assert set(on_disk.training["router"]["round1_accuracy_before_refit"]) == {"pingpong", "apple"}
     policy, _ = load_student_policy("rotate", root)
     teacher = load_teacher_policy("rotate", root)
     assert isinstance(policy, ExpertMixture) and isinstance(teacher, TeacherSet)
