@@ -78,7 +78,9 @@ def expert_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 @pytest.fixture(scope="module")
 def composed(expert_runs: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, SkillConfig]:
     root = tmp_path_factory.mktemp("composed")
-    cfg = compose("rotate", expert_runs, root, RouterOptions(envs_per_object=4, steps=40, stride=2, epochs=40, threads=1))
+    cfg = compose(
+        "rotate", expert_runs, root, RouterOptions(envs_per_object=4, steps=40, stride=2, epochs=40, threads=1)
+    )
     return root, cfg
 
 
@@ -113,6 +115,34 @@ def test_engine_serves_a_composed_skill_like_any_other(composed: tuple[Path, Ski
         cmd = engine.step(stream, obs)
         assert cmd.target.shape == (22,) and np.isfinite(cmd.target).all()
         assert cmd.checkpoint_id == cfg.checkpoint_id
+    engine.close_stream(stream)
+
+
+def test_a_stream_routes_by_the_evidence_it_accumulated_and_a_new_axis_starts_afresh(
+    composed: tuple[Path, SkillConfig],
+) -> None:
+    from services.copilot_server.engine import HandStream
+
+    root, _ = composed
+    engine = CopilotEngine.from_checkpoints(root)
+    mix = engine.skills["rotate"].policy
+    assert isinstance(mix, ExpertMixture) and mix.decay == 0.95
+    rng = np.random.default_rng(0)
+    stream, shadow = engine.open_stream(), HandStream()  # the shadow sees the same history: same observations
+    expected = None
+    for axis in ("z+", "z+", "z+", "z+", "z-", "z-"):
+        q = rng.uniform(0.0, 1.0, 22).astype(np.float32)
+        obs = HandObservation("right", q, q, rng.normal(size=30).astype(np.float32), skill="rotate", axis=axis)
+        fresh = shadow.key is not None and shadow.key[1] != axis
+        _, vec = engine.observe(shadow, obs)
+        o = torch.from_numpy(vec)[None]
+        with torch.no_grad():  # e_t = 0.95·e_{t−1} + log p(k | o_t); a new axis starts from nothing
+            logp = torch.log_softmax(mix.logits(o), dim=-1)
+            expected = logp if expected is None or fresh else 0.95 * expected + logp
+            want = np.clip(mix.experts[int(expected.argmax())](o)[0].numpy(), -1.0, 1.0)
+        cmd = engine.step(stream, obs)
+        torch.testing.assert_close(stream.evidence, expected)
+        np.testing.assert_allclose(cmd.delta, want, rtol=1e-5, atol=1e-6)
     engine.close_stream(stream)
 
 
