@@ -81,7 +81,11 @@ def train(
         teacher=teacher_cfg,
         student=StudentConfig(train_head=student_train_head),
     )
-    run(opts)
+    try:
+        run(opts)
+    except ValueError as err:  # bad --init-from / --object: say so, no traceback
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from None
 
 
 @experts_app.command("copilot-experts")

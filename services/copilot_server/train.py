@@ -153,6 +153,8 @@ def student_rl(opts: TrainOptions, env: Any, run_dir: Path) -> None:
     student, cfg = load_student_policy(src.name, src.parent)
     if cfg.experts:
         raise ValueError(f"{src} is a set of experts; fine-tune each expert's own directory")
+    if cfg.skill != opts.skill:
+        raise ValueError(f"{src} holds a {cfg.skill!r} student, not {opts.skill!r}")
     trainer = TeacherTrainer(env, opts.teacher, run_dir)
     resumed = opts.resume and trainer.load()
     if not resumed:
