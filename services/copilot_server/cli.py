@@ -45,6 +45,9 @@ def train(
     student_train_head: bool = typer.Option(
         False, "--student-train-head", help="distillation also trains the copied action head (behaviour cloning)"
     ),
+    presets: str = typer.Option(
+        "", help="env presets replacing the skill's, comma-separated; a repeated one gets more envs"
+    ),
     lr: float = typer.Option(None, help="PPO learning rate (default 5e-4; 1e-4 for student-rl)"),
     init_std: float = typer.Option(None, help="initial action noise std (default 0.4; 0.15 for student-rl)"),
 ) -> None:
@@ -78,6 +81,7 @@ def train(
         if rl
         else (init_from / "teacher.safetensors" if init_from and init_from.is_dir() else init_from),
         init_student=init_from if rl else None,
+        presets=presets,
         teacher=teacher_cfg,
         student=StudentConfig(train_head=student_train_head),
     )

@@ -148,13 +148,21 @@ def obs_spec_of(env: Any) -> ObsSpec:
 
 
 def make_env(
-    skill: str, objects: str, num_envs: int, threads: int, seed: int, **over: Any
+    skill: str, objects: str, num_envs: int, threads: int, seed: int, presets: str = "", **over: Any
 ) -> tuple[CopilotVecEnv, EnvSpec]:
-    """One batch over ``objects`` × the skill's presets (axes), ``num_envs`` split evenly."""
+    """One batch over ``objects`` × the skill's presets (axes), ``num_envs`` split evenly.
+
+    ``presets`` (comma-separated) replaces the skill's list; naming one twice gives it twice the envs
+    (``rotate_z+,rotate_z-,rotate_z-`` trains the clockwise axis on two thirds of the batch).
+    """
     from sim.envs.inhand import InHandVecEnv
 
     names = resolve_objects(objects)
-    presets = SKILL_PRESETS[skill]
+    presets_ = tuple(p for p in presets.split(",") if p) or SKILL_PRESETS[skill]
+    unknown = [p for p in presets_ if p not in SKILL_PRESETS[skill]]
+    if unknown:
+        raise ValueError(f"presets {unknown} are not {skill!r} presets; choose from {list(SKILL_PRESETS[skill])}")
+    presets = presets_
     parts = [(o, p) for o in names for p in presets]
     per = max(1, num_envs // len(parts))
     envs = [

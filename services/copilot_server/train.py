@@ -47,6 +47,8 @@ class TrainOptions:
     """Warm-start the teacher's actor from this exported ``teacher.safetensors`` (fresh critic)."""
     critic_warmup: int = 20
     """Critic-only iterations after a warm start."""
+    presets: str = ""
+    """Comma-separated env presets replacing the skill's (a repeated one gets more envs); see ``make_env``."""
     init_student: Path | None = None
     """``phase="student-rl"``: the skill directory whose distilled student PPO fine-tunes."""
     teacher: TeacherConfig = TeacherConfig()
@@ -118,7 +120,8 @@ class Exporter:
                 "command": f"dexmode train copilot --skill {self.opts.skill} --object {self.opts.objects} "
                 f"--steps {self.opts.teacher_steps} --student-steps {self.opts.student_steps} --seed {self.opts.seed}"
                 + (f" --init-from {self.opts.init_teacher}" if self.opts.init_teacher else "")
-                + (" --student-train-head" if self.opts.student.train_head else ""),
+                + (" --student-train-head" if self.opts.student.train_head else "")
+                + (f" --presets {self.opts.presets}" if self.opts.presets else ""),
                 "seed": self.opts.seed,
                 "objects": list(self.spec.objects),
                 "num_envs": self.opts.num_envs,
@@ -191,7 +194,7 @@ def run(opts: TrainOptions) -> None:
     torch.manual_seed(opts.seed)
     run_dir = opts.run_dir or REPO / "runs" / "copilot" / opts.skill
     run_dir.mkdir(parents=True, exist_ok=True)
-    env, spec = make_env(opts.skill, opts.objects, opts.num_envs, opts.threads, opts.seed)
+    env, spec = make_env(opts.skill, opts.objects, opts.num_envs, opts.threads, opts.seed, presets=opts.presets)
     if opts.phase == "student-rl":
         student_rl(opts, env, run_dir)
         return

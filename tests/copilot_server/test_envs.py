@@ -65,3 +65,15 @@ def test_multi_object_vecenv_speaks_rsl_rl() -> None:
     obs, rew, dones, extras = env.step(torch.zeros(8, 22))
     assert rew.shape == dones.shape == extras["time_outs"].shape == (8,)
     env.close()
+
+
+def test_a_repeated_preset_gets_more_of_the_batch_and_an_unknown_one_is_refused() -> None:
+    import pytest
+
+    from services.copilot_server.envs import make_env
+
+    env, spec = make_env("rotate", "pingpong", 6, 1, 0, presets="rotate_z+,rotate_z-,rotate_z-")
+    assert [e.cfg.axis for e in env.envs] == ["z+", "z-", "z-"] and spec.axes == ("z+", "z-")
+    env.close()
+    with pytest.raises(ValueError, match="not 'rotate' presets"):
+        make_env("rotate", "pingpong", 6, 1, 0, presets="hold")
