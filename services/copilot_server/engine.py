@@ -85,8 +85,8 @@ class Skill:
         with torch.inference_mode():
             o = torch.from_numpy(obs_vec).unsqueeze(0)
             if isinstance(self.policy, ExpertMixture) and stream is not None:
-                stream.evidence = self.policy.evidence(o, stream.evidence)
-                out = self.policy.act(o, stream.evidence.argmax(dim=-1))[0].numpy()
+                acts, stream.evidence = self.policy.step(o, stream.evidence)
+                out = acts[0].numpy()
             else:
                 out = self.policy(o)[0].numpy()
         return np.clip(out, -1.0, 1.0)

@@ -158,12 +158,11 @@ def make_env(
     from sim.envs.inhand import InHandVecEnv
 
     names = resolve_objects(objects)
-    presets_ = tuple(p for p in presets.split(",") if p) or SKILL_PRESETS[skill]
-    unknown = [p for p in presets_ if p not in SKILL_PRESETS[skill]]
+    chosen = tuple(p for p in presets.split(",") if p) or SKILL_PRESETS[skill]
+    unknown = [p for p in chosen if p not in SKILL_PRESETS[skill]]
     if unknown:
         raise ValueError(f"presets {unknown} are not {skill!r} presets; choose from {list(SKILL_PRESETS[skill])}")
-    presets = presets_
-    parts = [(o, p) for o in names for p in presets]
+    parts = [(o, p) for o in names for p in chosen]
     per = max(1, num_envs // len(parts))
     envs = [
         InHandVecEnv(sim_config(skill, o, p, per, threads, seed * 1000 + k, **over)) for k, (o, p) in enumerate(parts)

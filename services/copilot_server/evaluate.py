@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.copilot_server.checkpoint import CHECKPOINT_ROOT, SkillConfig, skill_dir
+from services.copilot_server.checkpoint import CHECKPOINT_ROOT, skill_dir
 from services.copilot_server.envs import SKILL_PRESETS, sim_config
 from services.copilot_server.experts import ExpertMixture, TeacherSet, load_student_policy, load_teacher_policy
 from services.copilot_server.gait_baseline import FingerGait
@@ -45,14 +45,6 @@ class EvalOptions:
     root: Path | None = None
 
 
-def load_student(skill: str, root: Path | None = None) -> tuple[StudentPolicy | ExpertMixture, SkillConfig]:
-    return load_student_policy(skill, root)
-
-
-def load_teacher(skill: str, root: Path | None = None) -> TeacherPolicy | TeacherSet:
-    return load_teacher_policy(skill, root)
-
-
 def student_controller(policy: StudentPolicy | ExpertMixture, routes: list[np.ndarray] | None = None) -> Controller:
     """The student's mean action; a mixture's route per env and step is appended to ``routes`` when given."""
 
@@ -63,13 +55,11 @@ def student_controller(policy: StudentPolicy | ExpertMixture, routes: list[np.nd
         with torch.inference_mode():
             if not isinstance(policy, ExpertMixture):
                 return policy(o).numpy()
-            fresh = torch.from_numpy(env.episode_length_buf == 0)[:, None]
-            prior = torch.where(fresh, 0.0, evidence[0]) if evidence else None
-            evidence[:] = [policy.evidence(o, prior)]
-            route = evidence[0].argmax(dim=-1)
+            acts, ev = policy.step(o, evidence[0] if evidence else None, torch.from_numpy(env.episode_length_buf == 0))
+            evidence[:] = [ev]
             if routes is not None:
-                routes.append(route.numpy())
-            return policy.act(o, route).numpy()
+                routes.append(ev.argmax(dim=-1).numpy())
+            return acts.numpy()
 
     return act
 
@@ -138,14 +128,14 @@ def run_eval(opts: EvalOptions, out: Path | None = None) -> dict[str, Any]:
     """The whole table; writes the JSON to ``out`` (default: ``checkpoints/<skill>/eval.json``)."""
     torch.set_num_threads(1)
     t0 = time.time()
-    student, cfg = load_student(opts.skill, opts.root)
+    student, cfg = load_student_policy(opts.skill, opts.root)
     # name -> object -> controller (a teacher set is told the object: it is the privileged oracle)
     routes: dict[str, list[np.ndarray]] = {}
     controllers: dict[str, Callable[[str], Controller]] = {
         "policy": lambda obj: student_controller(student, routes.setdefault(obj, []))
     }
     if opts.teacher and (skill_dir(opts.skill, opts.root) / "teacher.safetensors").is_file():
-        teacher = load_teacher(opts.skill, opts.root)
+        teacher = load_teacher_policy(opts.skill, opts.root)
         controllers["teacher"] = lambda obj: teacher_controller(
             teacher.for_object(obj) if isinstance(teacher, TeacherSet) else teacher
         )

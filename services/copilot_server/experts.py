@@ -5,9 +5,11 @@ ball (3 %); a policy trained on the ping-pong ball alone turned it (63 %) and fo
 ship as a set of experts, one per object, each a full teacher/student pair trained by ``dexmode train copilot
 --object <name>``, plus a router: a small classifier from the student's observation (joint history, fingertip
 forces, axis) to the object in hand. The object's size shows in the grasp, so the router needs no new input and
-the contract (``HandObservation``) is unchanged. Routing is hard top-1 per step::
+the contract (``HandObservation``) is unchanged. Routing is hard top-1 on the evidence a stream accumulated::
 
-    k = argmax router(norm(o))      a = expert_k(o)
+    e_t = decay·e_{t−1} + log softmax(router(norm(o_t)))      k = argmax e_t      a = expert_k(o_t)
+
+(``Act``, which has no stream, routes by its one observation.)
 
 ``dexmode train copilot-experts --skill rotate --expert pingpong=DIR --expert tennis=DIR --expert apple=DIR``
 trains the router on observations each object's own expert visits (and some visited while another expert acts,
@@ -82,6 +84,15 @@ class ExpertMixture(nn.Module):
             return self.experts[int(route[0])](obs)
         out = torch.stack([e(obs) for e in self.experts])  # [K, B, A]
         return out[route, torch.arange(obs.shape[0])]
+
+    def step(
+        self, obs: Float[Tensor, "b o"], evidence: Float[Tensor, "b k"] | None, fresh: Tensor | None = None
+    ) -> tuple[Float[Tensor, "b a"], Float[Tensor, "b k"]]:
+        """One step of ``b`` streams: their evidence updated (restarted where ``fresh``), the routed actions."""
+        if evidence is not None and fresh is not None:
+            evidence = torch.where(fresh[:, None], 0.0, evidence)
+        evidence = self.evidence(obs, evidence)
+        return self.act(obs, evidence.argmax(dim=-1)), evidence
 
     def forward(self, obs: Float[Tensor, "b o"]) -> Float[Tensor, "b a"]:
         """One step with no stream history (``Act``): routed by this observation alone."""
@@ -221,11 +232,9 @@ def gather_router_data(
                 hold_l.append(torch.from_numpy(holdout))
             with torch.inference_mode():
                 if round_ > 0:  # routed the way a served stream is: by the evidence since its episode began
-                    fresh = torch.from_numpy(env.episode_length_buf == 0)
-                    ev = mixture.evidence(o, None if ev is None else torch.where(fresh[:, None], 0.0, ev))
-                    acts = mixture.act(o, ev.argmax(dim=-1))
+                    acts, ev = mixture.step(o, ev, torch.from_numpy(env.episode_length_buf == 0))
                 else:
-                    acts = torch.stack([e(o) for e in mixture.experts])[torch.from_numpy(actor), torch.arange(n)]
+                    acts = mixture.act(o, torch.from_numpy(actor))
             obs, *_ = env.step(acts.clamp(-1, 1).numpy())
             bar.update(1)
         env.close()
@@ -317,6 +326,7 @@ def compose(skill: str, sources: dict[str, Path], out_root: Path, opts: RouterOp
         base,
         experts=tuple(names),
         router_hidden=tuple(opts.hidden),
+        router_decay=mixture.decay,
         checkpoint_id=f"{skill}-{file_digest(out / 'student.safetensors')}",
         training=record,
     )

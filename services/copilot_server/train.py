@@ -73,6 +73,23 @@ def _sim_commit() -> str:
     return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
+def train_command(opts: TrainOptions) -> str:
+    """The ``dexmode train copilot`` command line that reproduces ``opts`` (recorded in every export)."""
+    rl = opts.phase == "student-rl"
+    init = opts.init_student if rl else opts.init_teacher
+    parts = [
+        f"dexmode train copilot --skill {opts.skill} --object {opts.objects} --steps {opts.teacher_steps}",
+        "" if rl else f"--student-steps {opts.student_steps}",
+        "" if opts.phase == "both" else f"--phase {opts.phase}",
+        f"--seed {opts.seed}",
+        f"--init-from {init}" if init else "",
+        "--student-train-head" if opts.student.train_head else "",
+        f"--presets {opts.presets}" if opts.presets else "",
+        f"--lr {opts.teacher.learning_rate:g} --init-std {opts.teacher.init_std:g}" if rl else "",
+    ]
+    return " ".join(p for p in parts if p)
+
+
 class Exporter:
     """Writes the shipped files of a skill: weights, config.json (with the training record)."""
 
@@ -117,11 +134,7 @@ class Exporter:
         self.record.update(record)
         self.record.update(
             {
-                "command": f"dexmode train copilot --skill {self.opts.skill} --object {self.opts.objects} "
-                f"--steps {self.opts.teacher_steps} --student-steps {self.opts.student_steps} --seed {self.opts.seed}"
-                + (f" --init-from {self.opts.init_teacher}" if self.opts.init_teacher else "")
-                + (" --student-train-head" if self.opts.student.train_head else "")
-                + (f" --presets {self.opts.presets}" if self.opts.presets else ""),
+                "command": train_command(self.opts),
                 "seed": self.opts.seed,
                 "objects": list(self.spec.objects),
                 "num_envs": self.opts.num_envs,
@@ -164,19 +177,18 @@ def student_rl(opts: TrainOptions, env: Any, run_dir: Path) -> None:
         trainer.actor.load_student(student)  # type: ignore[attr-defined]
     out = skill_dir(opts.skill, opts.checkpoint_root or CHECKPOINT_ROOT)
     out.mkdir(parents=True, exist_ok=True)
+    if (src / "teacher.safetensors").is_file() and src.resolve() != out.resolve():
+        shutil.copy(src / "teacher.safetensors", out / "teacher.safetensors")  # the student's teacher, unchanged
     started = time.time()
 
     def export(t: TeacherTrainer) -> None:
         save_file(_state_dict(t.actor.to_student()), str(out / "student.safetensors"))  # type: ignore[attr-defined]
-        if (src / "teacher.safetensors").is_file() and src.resolve() != out.resolve():
-            shutil.copy(src / "teacher.safetensors", out / "teacher.safetensors")
         record = dict(cfg.training) | {
             "student_rl_env_steps": t.env_steps,
             "student_rl_wall_s": round(time.time() - started, 1),
             "student_rl_source": str(src),
             "student_rl_cfg": opts.teacher.to_json(),
-            "student_rl_command": f"dexmode train copilot --skill {opts.skill} --object {opts.objects} --phase "
-            f"student-rl --steps {opts.teacher_steps} --init-from {src} --seed {opts.seed}",
+            "student_rl_command": train_command(opts),
         }
         record["wall_s"] = round(float(cfg.training.get("wall_s", 0.0)) + record["student_rl_wall_s"], 1)
         cid = f"{opts.skill}-{file_digest(out / 'student.safetensors')}"

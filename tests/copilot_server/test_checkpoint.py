@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from services.copilot_server.checkpoint import CHECKPOINT_ROOT, available_skills, load_config
-from services.copilot_server.evaluate import load_student
+from services.copilot_server.experts import load_student_policy as load_student
 
 SHIPPED = available_skills()
 

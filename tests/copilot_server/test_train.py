@@ -125,6 +125,7 @@ def test_student_rl_starts_from_the_distilled_student_and_exports_a_student(tmp_
     assert all(torch.equal(tuned[k], source[k]) for k in source if k.startswith("obs_normalizer."))
     cfg = json.loads((tmp_path / "rl" / "rotate" / "config.json").read_text())
     assert cfg["training"]["student_rl_env_steps"] == 3 * per_iter and cfg["checkpoint_id"].startswith("rotate-")
+    assert f"--phase student-rl --seed 0 --init-from {src}" in cfg["training"]["student_rl_command"]
     assert (tmp_path / "rl" / "rotate" / "teacher.safetensors").is_file()
     engine = CopilotEngine.from_checkpoints(tmp_path / "rl")
     assert engine.skills["rotate"].config.checkpoint_id == cfg["checkpoint_id"]
