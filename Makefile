@@ -1,21 +1,35 @@
 # DexMoDE: every target does its own setup (idempotent) through `make install`.
 VENV ?= .venv
+# The lock is compiled for CPython 3.11 on Linux x86_64; its hashes are that interpreter's wheels.
+PYTHON ?= $(shell command -v python3.11 2>/dev/null || echo python3)
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
+LOCK := requirements.lock
+# Where the lock's CPU torch wheel comes from when pip's own sources do not have it.
+TORCH_CPU_INDEX ?= https://download.pytorch.org/whl/cpu
+LOCK_EXTRAS := --extra sim --extra vla --extra copilot --extra gateway --extra teleop --extra dev
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install tools proto lint test test-slow demo up clean
+.PHONY: install lock tools proto lint test test-slow demo up clean
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml
-	@test -x $(PY) || python3 -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	@# torch: the local CPU build when it is on disk, otherwise any release in our range.
-	$(PY) -m pip install -q torch==2.13.0 || $(PY) -m pip install -q 'torch>=2.4,<2.15'
-	$(PY) -m pip install -q -e '.[all,dev]'
+# Every package at the lock's version and hash (torch is its CPU build), then the project itself without deps.
+$(STAMP): pyproject.toml $(LOCK)
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --require-hashes --no-deps -r $(LOCK) || \
+	  $(PY) -m pip install -q --require-hashes --no-deps -r $(LOCK) --extra-index-url $(TORCH_CPU_INDEX)
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
+	$(PY) -m pip check
 	@touch $@
+
+# Re-resolve every pin from pyproject.toml's ranges (tests/roof/test_lock.py fails while the two disagree).
+lock:
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@$(PY) -m piptools --version >/dev/null 2>&1 || $(PY) -m pip install -q pip-tools
+	$(PY) -m piptools compile --quiet --generate-hashes --allow-unsafe --strip-extras --no-emit-index-url \
+	  --no-emit-find-links $(LOCK_EXTRAS) -o $(LOCK) pyproject.toml requirements/torch-cpu.in
 
 proto: install
 	scripts/gen_proto.sh

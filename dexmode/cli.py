@@ -6,11 +6,12 @@ their heavy dependencies inside the command, so ``dexmode --help`` stays fast.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import logging
 import sys
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -134,18 +135,20 @@ def health_redis(url: str, timeout: float = 2.0) -> None:
     raise typer.Exit(0 if redis_ok(url, timeout) else 1)
 
 
-def _reader(redis_url: str | None) -> Any:
-    import os
-
+@contextlib.contextmanager
+def _episode_reader(redis_url: str | None) -> Iterator[Any]:
+    """A reader on the given Redis, ``REDIS_URL``, or the embedded store (started for the command if need be)."""
     from services.common.episode_log import EpisodeReader
+    from services.common.store import open_store
 
-    url = redis_url or os.environ.get("REDIS_URL")
-    if not url:
-        _fail("no Redis to read: pass --redis-url or set REDIS_URL (the embedded Redis of `dexmode up` prints it)")
-    return EpisodeReader(url)
+    with open_store(redis_url) as url, EpisodeReader(url) as reader:
+        yield reader
 
 
-RedisOpt = Annotated[str | None, typer.Option("--redis-url", help="Redis URL (default: $REDIS_URL).")]
+RedisOpt = Annotated[
+    str | None,
+    typer.Option("--redis-url", help="Redis URL (default: $REDIS_URL, else the embedded store; see README)."),
+]
 
 
 @episodes_app.command("list")
@@ -154,8 +157,8 @@ def episodes_list(redis_url: RedisOpt = None, as_json: Annotated[bool, typer.Opt
     from services.common.errors import DexmodeError
 
     try:
-        reader = _reader(redis_url)
-        rows = [(eid, reader.metadata(eid), reader.frame_count(eid)) for eid in reader.list_episodes()]
+        with _episode_reader(redis_url) as reader:
+            rows = [(eid, reader.metadata(eid), reader.frame_count(eid)) for eid in reader.list_episodes()]
     except (DexmodeError, OSError) as exc:
         _fail(str(exc))
     if as_json:
@@ -168,15 +171,30 @@ def episodes_list(redis_url: RedisOpt = None, as_json: Annotated[bool, typer.Opt
 
 
 @episodes_app.command("show")
-def episodes_show(episode_id: str, redis_url: RedisOpt = None) -> None:
+def episodes_show(
+    episode_id: str, redis_url: RedisOpt = None, as_json: Annotated[bool, typer.Option("--json")] = False
+) -> None:
     """A summary of one episode: ticks, duration, events, cameras, first/last step."""
     from services.common.errors import DexmodeError
 
     try:
-        summary = _reader(redis_url).summary(episode_id)
+        with _episode_reader(redis_url) as reader:
+            summary, meta = reader.summary(episode_id), reader.metadata(episode_id)
     except (DexmodeError, OSError, LookupError) as exc:
         _fail(str(exc))
-    typer.echo(json.dumps({**_jsonable(summary), "duration_s": round(summary.duration_s, 3)}, indent=2))
+    record = {**_jsonable(summary), "duration_s": round(summary.duration_s, 3)}
+    if as_json:
+        typer.echo(json.dumps(record, indent=2))
+        return
+    typer.echo(f"{episode_id}  task={meta.task}  mode={meta.mode}  status={summary.status}")
+    typer.echo(f"  ticks     {record['ticks']} (steps {record['first_step']}..{record['last_step']})")
+    typer.echo(f"  duration  {record['duration_s']} s")
+    typer.echo(f"  events    {_counts(record.get('events_by_kind', {}))}")
+    typer.echo(f"  cameras   {_counts(record.get('cameras', {}))}")
+
+
+def _counts(counts: Mapping[str, Any]) -> str:
+    return ", ".join(f"{k}={v}" for k, v in sorted(counts.items())) or "none"
 
 
 @episodes_app.command("delete")
@@ -185,7 +203,8 @@ def episodes_delete(episode_id: str, redis_url: RedisOpt = None) -> None:
     from services.common.errors import DexmodeError
 
     try:
-        _reader(redis_url).delete(episode_id)
+        with _episode_reader(redis_url) as reader:
+            reader.delete(episode_id)
     except (DexmodeError, OSError, LookupError) as exc:
         _fail(str(exc))
     typer.echo(f"deleted episode {episode_id}")

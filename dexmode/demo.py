@@ -30,20 +30,22 @@ def run_synthetic_demo(out: Path, seconds: float = 10.0) -> int:
     from dexmode.report import load_series, plot_episode, write_gif
     from services.common.episode_log import EpisodeReader
     from services.common.episode_log.synthetic import record_synthetic_episode
-    from services.common.redis_conn import EmbeddedRedis
+    from services.common.store import acquire_store, store_dir
 
     ticks = int(round(seconds * emb.CONTROL_HZ))
     episode_id = f"demo-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
-    with EmbeddedRedis() as redis_srv:
-        print(f"[demo] embedded Redis {redis_srv.url} (pid {redis_srv.pid})")
+    store = acquire_store()
+    try:
+        where = "REDIS_URL" if store.source == "url" else f"the embedded store in {store_dir()}, {store.source}"
+        print(f"[demo] Redis {store.url} ({where})")
         t0 = time.perf_counter()
-        wrote = record_synthetic_episode(redis_srv.url, episode_id, ticks=ticks, image_every=emb.CONTROL_HZ)
+        wrote = record_synthetic_episode(store.url, episode_id, ticks=ticks, image_every=emb.CONTROL_HZ)
         dt = time.perf_counter() - t0
         print(
             f"[demo] recorded synthetic episode {episode_id}: {wrote.frames} frames, {wrote.events} events, "
             f"{wrote.images} JPEG images in {dt * 1e3:.0f} ms"
         )
-        with EpisodeReader(redis_srv.url) as reader:
+        with EpisodeReader(store.url) as reader:
             s = reader.summary(episode_id)
             print(f"[demo] read back: {s.ticks} ticks, steps {s.first_step}..{s.last_step}, {s.duration_s:.2f} s")
             print(f"[demo]   events: {dict(s.events_by_kind)}")
@@ -55,5 +57,7 @@ def run_synthetic_demo(out: Path, seconds: float = 10.0) -> int:
             plot = plot_episode(load_series(reader, episode_id), out / "episode.png", title=f"synthetic {episode_id}")
             n = write_gif(reader, episode_id, out / "head_left.gif")
             print(f"[demo] wrote {plot} and {out / 'head_left.gif'} ({n} frames) from the log")
-    print("[demo] embedded Redis stopped; the synthetic demo keeps nothing (its Redis had no persistence)")
+    finally:
+        store.close()
+    print(f"[demo] the episode stays in the store: dexmode episodes show {episode_id}")
     return 0

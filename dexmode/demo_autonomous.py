@@ -64,6 +64,7 @@ def run_autonomous_demo(out: Path, seconds: float = 10.0, seed: int = 1000) -> i
     from dexmode.launcher import Launcher, LaunchError
     from dexmode.report import load_series, plot_episode, write_gif
     from services.common.episode_log import EpisodeReader
+    from services.common.store import store_dir
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     if DEMO_CHECKPOINT.is_dir():
@@ -115,6 +116,8 @@ def run_autonomous_demo(out: Path, seconds: float = 10.0, seed: int = 1000) -> i
             plot = plot_episode(load_series(reader, eid), out / "episode.png", title=f"{eid}: {instruction}")
             n = write_gif(reader, eid, out / "head_left.gif")
             print(f"[demo] wrote {plot} and {out / 'head_left.gif'} ({n} frames), both read back from Redis")
+        if not os.environ.get("REDIS_URL"):
+            print(f"[demo] the episode stays in the embedded store ({store_dir()}): dexmode episodes show {eid}")
         return 0 if snap.get("status") == "completed" else 1
     finally:
         launcher.stop()

@@ -1,7 +1,8 @@
 """`dexmode up`: run the services of docker-compose.yml as local processes, in dependency order.
 
 Same commands and environment as the containers, with two local rules: other services' host names
-resolve to 127.0.0.1, and a ``redis*`` image becomes an embedded Redis unless ``REDIS_URL`` is set.
+resolve to 127.0.0.1, and a ``redis*`` image becomes the embedded store
+(``services.common.store``) unless ``REDIS_URL`` is set.
 """
 
 from __future__ import annotations
@@ -136,13 +137,12 @@ class Launcher:
             self.running.append(_Running(spec, None, None))
             log.info("redis: using REDIS_URL=%s", url)
             return
-        from services.common.redis_conn import EmbeddedRedis
+        from services.common.store import acquire_store, store_dir
 
-        embedded = EmbeddedRedis()
-        embedded.start()
-        self.env["REDIS_URL"] = embedded.url
-        self.running.append(_Running(spec, None, None, embedded=embedded))
-        log.info("redis: embedded server at %s", embedded.url)
+        store = acquire_store()  # attached when it already runs; started (and stopped with us) otherwise
+        self.env["REDIS_URL"] = store.url
+        self.running.append(_Running(spec, None, None, embedded=store))
+        log.info("redis: embedded store at %s (%s, data in %s)", store.url, store.source, store_dir())
 
     def _wait_healthy(self, run: _Running, names: list[str]) -> None:
         spec = run.spec
@@ -185,8 +185,8 @@ class Launcher:
                     run.proc.wait()
                 log.info("stopped %s (exit %s)", run.spec.name, run.proc.returncode)
             if run.embedded is not None:
-                run.embedded.stop()
-                log.info("stopped embedded redis")
+                run.embedded.close()
+                log.info("closed the embedded store (%s)", run.embedded.source)
 
     def __enter__(self) -> Launcher:
         self.start()

@@ -1,22 +1,33 @@
-"""Shared fixtures. Redis: real servers only (REDIS_URL when set, else a private embedded redis-server)."""
+"""Shared fixtures. Redis: real servers only, each started by the tests (never a server they did not start).
+
+At import, before any test or subprocess: ``REDIS_URL`` is dropped, and the embedded store, the spill
+directory and the run outputs of the commands under test point into one temporary directory, so no test
+touches the user's store, home or a shared Redis.
+"""
 
 from __future__ import annotations
 
+import atexit
+import os
+import shutil
+import tempfile
 import uuid
 from collections.abc import Iterator
 
 import pytest
 
+_SANDBOX = tempfile.mkdtemp(prefix="dexmode-tests-")
+atexit.register(shutil.rmtree, _SANDBOX, ignore_errors=True)
+os.environ.pop("REDIS_URL", None)
+os.environ["DEXMODE_DATA_DIR"] = os.path.join(_SANDBOX, "data")
+os.environ["DEXMODE_SPILL_DIR"] = os.path.join(_SANDBOX, "spill")
+
 
 @pytest.fixture(scope="session")
 def redis_url() -> Iterator[str]:
-    """URL of a real Redis: ``REDIS_URL`` when set, else an embedded ``redis-server`` for the session."""
-    from services.common.redis_conn import EmbeddedRedis, redis_url_from_env
+    """URL of an embedded ``redis-server`` this test session started (on a free port, temporary data)."""
+    from services.common.redis_conn import EmbeddedRedis
 
-    url = redis_url_from_env()
-    if url:
-        yield url
-        return
     with EmbeddedRedis() as server:
         yield server.url
 

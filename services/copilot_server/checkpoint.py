@@ -22,6 +22,9 @@ from typing import Any, Final
 from services.common import embodiment as emb
 
 CHECKPOINT_ROOT = Path(__file__).resolve().parent / "checkpoints"
+"""The shipped skills (read-only at run time: trainers and evaluations write here only when told to)."""
+OUTPUT_ROOT = Path("out") / "copilot" / "checkpoints"
+"""Where trainers export by default (cwd-relative)."""
 
 AXES: Final = emb.ROTATION_AXES
 """Rotation axes by name (the contract's, ``services.common.embodiment.ROTATION_AXES``)."""

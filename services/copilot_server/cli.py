@@ -37,11 +37,13 @@ def train(
     num_envs: int = typer.Option(256, help="parallel environments"),
     threads: int = typer.Option(2, help="env worker threads"),
     seed: int = typer.Option(0),
-    run_dir: Path = typer.Option(None, help="where metrics and resume state go (default runs/copilot/<skill>)"),
+    run_dir: Path = typer.Option(None, help="where metrics and resume state go (default out/runs/copilot/<skill>)"),
     init_from: Path = typer.Option(
         None, help="warm-start the teacher from an exported teacher.safetensors (or a skill dir holding one)"
     ),
-    out: Path = typer.Option(None, help="checkpoint root to export into (default: the shipped checkpoints)"),
+    out: Path = typer.Option(
+        None, help="checkpoint root to export into (default: out/copilot/checkpoints; the shipped root only if given)"
+    ),
     student_train_head: bool = typer.Option(
         False, "--student-train-head", help="distillation also trains the copied action head (behaviour cloning)"
     ),
@@ -96,7 +98,9 @@ def train(
 def train_experts(
     skill: str = typer.Option("rotate", help="the skill the experts were trained for"),
     expert: list[str] = typer.Option(..., help="NAME=SKILL_DIR, one per object, e.g. pingpong=runs/pp/ckpt/rotate"),
-    out: Path = typer.Option(None, help="checkpoint root to write into (default: the shipped checkpoints)"),
+    out: Path = typer.Option(
+        None, help="checkpoint root to write into (default: out/copilot/checkpoints; the shipped root only if given)"
+    ),
     steps: int = typer.Option(400, help="control steps of router data per object and axis (400: one 20 s episode)"),
     rounds: int = typer.Option(2, help="data rounds: the experts drive round 0, the mixture itself the later ones"),
     envs: int = typer.Option(128, help="parallel envs (domain-randomization draws) per object and axis"),
@@ -104,7 +108,7 @@ def train_experts(
     seed: int = typer.Option(0),
 ) -> None:
     """Join per-object runs into one skill: their students behind a router trained to recognise the object."""
-    from services.copilot_server.checkpoint import CHECKPOINT_ROOT
+    from services.copilot_server.checkpoint import OUTPUT_ROOT
     from services.copilot_server.experts import RouterOptions, compose
 
     sources: dict[str, Path] = {}
@@ -117,7 +121,7 @@ def train_experts(
         sources[name] = Path(path)
     opts = RouterOptions(envs_per_object=envs, steps=steps, rounds=rounds, threads=threads, seed=seed)
     try:
-        cfg = compose(skill, sources, out or CHECKPOINT_ROOT, opts)
+        cfg = compose(skill, sources, out or OUTPUT_ROOT, opts)
     except (FileNotFoundError, ValueError) as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from None
@@ -134,7 +138,10 @@ def evaluate(
     baseline: bool = typer.Option(True, "--baseline/--no-baseline", help="also run the open-loop finger gait"),
     teacher: bool = typer.Option(True, "--teacher/--no-teacher", help="also run the privileged teacher"),
     as_json: bool = typer.Option(False, "--json", help="print the JSON instead of the table"),
-    out: Path = typer.Option(None, help="write the JSON here (default: beside the checkpoint, eval.json)"),
+    out: Path = typer.Option(None, help="write the JSON here (default: out/eval/copilot/<skill>/eval.json)"),
+    update_record: bool = typer.Option(
+        False, "--update-record", help="also rewrite the evaluated checkpoint's own eval.json (a shipped record)"
+    ),
     threads: int = typer.Option(2),
     checkpoints: Path = typer.Option(None, help="checkpoint root to evaluate (default: the shipped checkpoints)"),
 ) -> None:
@@ -152,7 +159,7 @@ def evaluate(
         threads=threads,
         root=checkpoints,
     )
-    result = run_eval(opts, out=out)
+    result = run_eval(opts, out=out, update_record=update_record)
     if as_json:
         typer.echo(json.dumps(result, indent=2))
     else:

@@ -124,8 +124,23 @@ def run_trials(
     }
 
 
-def run_eval(opts: EvalOptions, out: Path | None = None) -> dict[str, Any]:
-    """The whole table; writes the JSON to ``out`` (default: ``checkpoints/<skill>/eval.json``)."""
+def _record_name(opts: EvalOptions) -> str:
+    return "eval.json" if opts.axis == "z+" or opts.skill == "hold" else f"eval_{opts.axis}.json"
+
+
+def default_out(opts: EvalOptions) -> Path:
+    """Where an evaluation writes by default: ``out/eval/copilot/<skill>/eval[_<axis>].json`` (cwd-relative)."""
+    return Path("out") / "eval" / "copilot" / opts.skill / _record_name(opts)
+
+
+def record_path(opts: EvalOptions) -> Path:
+    """The record kept beside the evaluated checkpoint (``<root>/<skill>/eval[_<axis>].json``)."""
+    return skill_dir(opts.skill, opts.root or CHECKPOINT_ROOT) / _record_name(opts)
+
+
+def run_eval(opts: EvalOptions, out: Path | None = None, update_record: bool = False) -> dict[str, Any]:
+    """The whole table; writes the JSON to ``out`` (default :func:`default_out`), and to the checkpoint's own
+    record (:func:`record_path`) only when ``update_record``."""
     torch.set_num_threads(1)
     t0 = time.time()
     student, cfg = load_student_policy(opts.skill, opts.root)
@@ -168,10 +183,9 @@ def run_eval(opts: EvalOptions, out: Path | None = None) -> dict[str, Any]:
         "eval_wall_s": round(time.time() - t0, 1),
         "command": f"dexmode eval copilot --skill {opts.skill} --axis {opts.axis} --trials {opts.trials} --json",
     }
-    name = "eval.json" if opts.axis == "z+" or opts.skill == "hold" else f"eval_{opts.axis}.json"
-    path = out or skill_dir(opts.skill, opts.root or CHECKPOINT_ROOT) / name
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2) + "\n")
+    for path in [out or default_out(opts)] + ([record_path(opts)] if update_record else []):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result, indent=2) + "\n")
     return result
 
 

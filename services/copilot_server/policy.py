@@ -42,7 +42,14 @@ class LatentMLPModel(MLPModel):
         encoder_dims: tuple[int, ...] | list[int] = (64, 32),
     ) -> None:
         super().__init__(
-            obs, obs_groups, obs_set, output_dim, hidden_dims, activation, obs_normalization, distribution_cfg
+            obs,
+            obs_groups,
+            obs_set,
+            output_dim,
+            hidden_dims=hidden_dims,
+            activation=activation,
+            obs_normalization=obs_normalization,
+            distribution_cfg=distribution_cfg,
         )
         if privileged_group not in self.obs_groups:
             raise ValueError(f"privileged group {privileged_group!r} not among {obs_set!r} groups {self.obs_groups}")
@@ -104,7 +111,14 @@ class AdaptMLPModel(MLPModel):
         adapt_dims: tuple[int, ...] | list[int] = (256, 128),
     ) -> None:
         super().__init__(
-            obs, obs_groups, obs_set, output_dim, hidden_dims, activation, obs_normalization, distribution_cfg
+            obs,
+            obs_groups,
+            obs_set,
+            output_dim,
+            hidden_dims=hidden_dims,
+            activation=activation,
+            obs_normalization=obs_normalization,
+            distribution_cfg=distribution_cfg,
         )
         self.latent_dim = latent_dim
         self.adapt = MLP(self.obs_dim, latent_dim, adapt_dims, activation, last_activation="tanh")

@@ -73,7 +73,7 @@ class TeacherConfig:
         }
 
     def rsl_rl_cfg(self) -> dict[str, Any]:
-        """The rsl_rl v5 train config (``obs_groups`` map rsl_rl's sets to the env's groups)."""
+        """The rsl_rl 6 train config (``obs_groups`` map rsl_rl's sets to the env's groups)."""
         actor_groups = [self.policy_group] if self.student_actor else [self.policy_group, self.privileged_group]
         return {
             "num_steps_per_env": self.num_steps_per_env,
@@ -190,7 +190,8 @@ class TeacherTrainer:
             frozen = it < critic_warmup
             for p in self.actor.parameters():
                 p.requires_grad_(not frozen)
-            losses = alg.update()  # PPO epochs over minibatches
+            losses, _ = alg.update()  # PPO epochs over minibatches
+            losses["entropy"] = -losses["entropy"]  # rsl_rl reports the entropy loss; the log keeps the entropy
             if frozen:  # the adaptive schedule saw KL = 0 and raised the rate; the actor must start at the base rate
                 alg.learning_rate = self.cfg.learning_rate
                 for group in alg.optimizer.param_groups:

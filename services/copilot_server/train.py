@@ -1,11 +1,11 @@
-"""``dexmode train copilot``: teacher (PPO) then student (latent distillation), exported to ``checkpoints/<skill>``.
+"""``dexmode train copilot``: teacher (PPO) then student (latent distillation), exported to ``<out>/<skill>``.
 
 One command and a seed reproduce a checkpoint::
 
     dexmode train copilot --skill rotate --object all --steps 20000000 --student-steps 2000000 --seed 0
 
-Metrics go to ``runs/copilot/<skill>/{teacher,student}.csv`` (+ TensorBoard); resume state is
-``runs/copilot/<skill>/*_state.pt``; every checkpoint also exports the small shipped files (a few hundred kB)
+Metrics go to ``out/runs/copilot/<skill>/{teacher,student}.csv`` (+ TensorBoard); resume state is
+``out/runs/copilot/<skill>/*_state.pt``; every checkpoint also exports the small shipped files (a few hundred kB)
 so intermediate checkpoints can be committed while the run continues.
 """
 
@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from safetensors.torch import save_file
 
-from services.copilot_server.checkpoint import CHECKPOINT_ROOT, ObsSpec, SkillConfig, file_digest, skill_dir
+from services.copilot_server.checkpoint import OUTPUT_ROOT, ObsSpec, SkillConfig, file_digest, skill_dir
 from services.copilot_server.envs import EnvSpec, make_env
 from services.copilot_server.metrics import MetricsLog
 from services.copilot_server.student import StudentConfig, StudentTrainer
@@ -95,7 +95,7 @@ class Exporter:
 
     def __init__(self, opts: TrainOptions, spec: EnvSpec, started: float, prior_wall_s: float) -> None:
         self.opts, self.spec, self.started, self.prior_wall_s = opts, spec, started, prior_wall_s
-        self.dir = skill_dir(opts.skill, opts.checkpoint_root or CHECKPOINT_ROOT)
+        self.dir = skill_dir(opts.skill, opts.checkpoint_root or OUTPUT_ROOT)
         self.record: dict[str, Any] = self._load_record()
 
     def _load_record(self) -> dict[str, Any]:
@@ -175,7 +175,7 @@ def student_rl(opts: TrainOptions, env: Any, run_dir: Path) -> None:
     resumed = opts.resume and trainer.load()
     if not resumed:
         trainer.actor.load_student(student)  # type: ignore[attr-defined]
-    out = skill_dir(opts.skill, opts.checkpoint_root or CHECKPOINT_ROOT)
+    out = skill_dir(opts.skill, opts.checkpoint_root or OUTPUT_ROOT)
     out.mkdir(parents=True, exist_ok=True)
     if (src / "teacher.safetensors").is_file() and src.resolve() != out.resolve():
         shutil.copy(src / "teacher.safetensors", out / "teacher.safetensors")  # the student's teacher, unchanged
@@ -204,7 +204,7 @@ def run(opts: TrainOptions) -> None:
     """Train ``opts.skill`` (teacher, student or both) and export the shipped checkpoint."""
     torch.set_num_threads(1)  # the env's worker threads own the cores; the MLPs are small
     torch.manual_seed(opts.seed)
-    run_dir = opts.run_dir or REPO / "runs" / "copilot" / opts.skill
+    run_dir = opts.run_dir or Path("out") / "runs" / "copilot" / opts.skill
     run_dir.mkdir(parents=True, exist_ok=True)
     env, spec = make_env(opts.skill, opts.objects, opts.num_envs, opts.threads, opts.seed, presets=opts.presets)
     if opts.phase == "student-rl":

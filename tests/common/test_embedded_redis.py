@@ -15,6 +15,7 @@ import pytest
 from services.common import redis_conn
 from services.common.errors import UnavailableError
 from services.common.redis_conn import EmbeddedRedis, connect, ensure_redis, redis_url_from_env
+from services.common.store import running_store_url
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -71,17 +72,20 @@ def test_explicit_data_dir_is_kept(tmp_path: Path) -> None:
         assert connect(srv.url).get("k") == b"v"
 
 
-def test_ensure_redis_prefers_redis_url_else_embeds(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_ensure_redis_prefers_redis_url_else_the_store(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     monkeypatch.setenv("REDIS_URL", "redis://example.invalid:1/0")
     assert redis_url_from_env() == ensure_redis() == "redis://example.invalid:1/0"
     monkeypatch.setenv("REDIS_URL", "")
+    monkeypatch.setenv("DEXMODE_DATA_DIR", str(tmp_path / "data"))
     assert redis_url_from_env() is None
-    monkeypatch.setattr(redis_conn, "_embedded", None)
+    monkeypatch.setattr(redis_conn, "_store", None)
     url = ensure_redis()
     assert ensure_redis() == url and connect(url).ping()
-    server = redis_conn._embedded
-    assert server is not None and server.pid is not None
-    server.stop()
+    assert running_store_url(tmp_path / "data" / "redis") == url  # the persistent store, found by others
+    handle = redis_conn._store
+    assert handle is not None and handle.source == "started"
+    handle.close()
+    assert running_store_url(tmp_path / "data" / "redis") is None
 
 
 @pytest.mark.parametrize("how", ["exit", "sigkill"])

@@ -13,7 +13,6 @@ from services.common import embodiment as emb
 from services.common.types import ActionChunk, HandCommand, HandObservation, Observation
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, as `make test` sets it
-REDIS_URL = os.environ.get("REDIS_URL", "redis://127.0.0.1:6379/0")
 
 
 def wait_until(cond: Callable[[], object], timeout: float = 10.0, every: float = 0.02) -> object:

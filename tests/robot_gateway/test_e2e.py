@@ -20,7 +20,7 @@ from services.common.episode_log.reader import EpisodeReader
 from services.common.net import free_port
 
 from . import procs
-from .conftest import REDIS_URL, wait_until
+from .conftest import wait_until
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -73,8 +73,8 @@ def make_copilot_checkpoints(root: Path) -> Path:
 
 
 class System:
-    def __init__(self, tmp: Path) -> None:
-        self.tmp = tmp
+    def __init__(self, tmp: Path, redis_url: str) -> None:
+        self.tmp, self.redis_url = tmp, redis_url
         self.vla_port, self.cop_port, self.port, self.grpc_port = (free_port() for _ in range(4))
         self.ckpt = make_trigger_checkpoint(tmp / "ckpt")
         self.record = tmp / "received.f32"
@@ -83,7 +83,7 @@ class System:
         self.copilot = procs.copilot_server(self.cop_port, tmp, make_copilot_checkpoints(tmp / "copilot"))
         self.driver = procs.reference_driver(self.driver_addr, self.record, tmp, robot="mujoco")
         self.gw = procs.gateway(self.port, self.grpc_port, self.driver_addr, f"127.0.0.1:{self.vla_port}",
-                                f"127.0.0.1:{self.cop_port}", REDIS_URL, tmp)  # fmt: skip
+                                f"127.0.0.1:{self.cop_port}", redis_url, tmp)  # fmt: skip
         self.http = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=10)
 
     def start(self) -> None:
@@ -129,8 +129,8 @@ class System:
 
 
 @pytest.fixture(scope="module")
-def system(tmp_path_factory):
-    s = System(tmp_path_factory.mktemp("e2e"))
+def system(tmp_path_factory, redis_url):
+    s = System(tmp_path_factory.mktemp("e2e"), redis_url)
     try:
         s.start()
         yield s
@@ -138,8 +138,8 @@ def system(tmp_path_factory):
         s.stop()
 
 
-def read(eid: str):
-    with EpisodeReader(REDIS_URL) as r:
+def read(system: System, eid: str):
+    with EpisodeReader(system.redis_url) as r:
         return list(r.frames(eid)), r.events(eid)
 
 
@@ -152,7 +152,7 @@ def test_frames_are_exactly_the_ticks_that_ran_and_what_the_robot_received(syste
     eid = system.episode(task="idle", instruction="stay still")
     wait_until(lambda: system.step(eid) >= 60, timeout=30)
     snap = system.stop_episode(eid)
-    frames, events = read(eid)
+    frames, events = read(system, eid)
     assert [f.step for f in frames] == list(range(snap["step"]))
     got = system.received()[before:]
     assert len(got) == len(frames)
@@ -173,7 +173,7 @@ def test_kill9_vla_holds_within_one_tick_and_resumes_after_restart(system: Syste
     wait_until(lambda: system.http.get(f"/v1/episodes/{eid}").json()["metrics"]["events"].get("vla_restored"), 40)
     time.sleep(0.5)
     system.stop_episode(eid)
-    frames, events = read(eid)
+    frames, events = read(system, eid)
     lost, back = faults(events, "vla_lost")[0], faults(events, "vla_restored")[0]
     held = [f for f in frames if lost.step <= f.step < back.step]
     assert held and all(f.hand_source == ("hold", "hold") for f in held)
@@ -190,7 +190,7 @@ def test_trigger_engages_copilot_for_the_configured_hand(system: System) -> None
     eid = system.episode(task="tabletop_pick", policy={"skill": system.skill})
     wait_until(lambda: system.http.get(f"/v1/episodes/{eid}").json()["metrics"]["copilot_ticks"] > 40, timeout=40)
     system.stop_episode(eid)
-    frames, events = read(eid)
+    frames, events = read(system, eid)
     engage = next(e for e in events if e.kind == "copilot_engage")
     assert engage.payload["side"] == "right" and engage.payload["by"] == "trigger"
     assert engage.payload["skill"] == system.skill
@@ -214,7 +214,7 @@ def test_kill9_copilot_while_engaged_holds_the_hand_and_resumes(system: System) 
     wait_until(lambda: system.http.get(f"/v1/episodes/{eid}").json()["metrics"]["events"].get("copilot_up", 0) >= 2, 40)
     time.sleep(0.3)
     system.stop_episode(eid)
-    frames, events = read(eid)
+    frames, events = read(system, eid)
     lost = faults(events, "copilot_lost")[0]
     back = faults(events, "copilot_up")[-1]
     held = [f for f in frames if lost.step < f.step < back.step]
@@ -234,7 +234,7 @@ def test_estop_holds_and_refuses_until_reset_and_rest_errors(system: System) -> 
     s1 = system.step(eid)
     wait_until(lambda: system.step(eid) >= s1 + 25, timeout=30)
     system.stop_episode(eid)
-    frames, events = read(eid)
+    frames, events = read(system, eid)
     stop_at = next(e.step for e in events if e.kind == "estop")
     reset_at = next(e.step for e in events if e.kind == "estop_reset")
     held = [f for f in frames if stop_at < f.step < reset_at]

@@ -49,8 +49,8 @@ def test_selection_pulls_dependencies(compose_file):
         selection(specs, ["wbe"])
 
 
-def test_up_starts_in_order_waits_for_health_and_stops(compose_file, tmp_path, monkeypatch):
-    monkeypatch.setenv("REDIS_URL", os.environ.get("REDIS_URL", "redis://127.0.0.1:6379/0"))
+def test_up_starts_in_order_waits_for_health_and_stops(compose_file, tmp_path, monkeypatch, redis_url):
+    monkeypatch.setenv("REDIS_URL", redis_url)
     launcher = Launcher(only=["web"], log_dir=tmp_path / "logs", compose_file=compose_file)
     seen = []
     launcher.start(on_healthy=seen.append)

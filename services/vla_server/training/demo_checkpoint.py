@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", type=Path, default=Path("services/vla_server/checkpoints/demo_tiny"))
+    p.add_argument("--out", type=Path, default=Path("out/vla/demo_tiny"))  # the shipped one only when named
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
 
