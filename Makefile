@@ -37,7 +37,7 @@ proto: install
 lint: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(VENV)/bin/mypy services/common
+	$(VENV)/bin/mypy services/common services/robot_gateway
 
 # docker-compose (Debian's package) validates the compose file offline; best effort, the test skips without it.
 tools:

@@ -97,7 +97,8 @@ def _start_vla(port: int) -> subprocess.Popen[bytes]:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "DEXMODE_LOG_FORMAT": "text"}
     log = open(Path(tempfile.gettempdir()) / "bench-vla.log", "wb")  # noqa: SIM115
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
-    from services.common.clients.vla import VlaClient, synthetic_observation
+    from services.common.clients.vla import VlaClient
+    from services.common.vla_values import synthetic_observation
 
     with VlaClient(f"127.0.0.1:{port}", timeout=2.0) as c:
         t_end = time.monotonic() + 120

@@ -36,8 +36,9 @@ import torch
 from _machine import loopback_wakeup  # benchmarks/ is on sys.path when run as a script
 
 from dexmode.health import wait_grpc_serving
-from services.common.clients.vla import AsyncVlaClient, VlaClient, synthetic_observation
+from services.common.clients.vla import AsyncVlaClient, VlaClient
 from services.common.net import free_port
+from services.common.vla_values import synthetic_observation
 from services.vla_server.engine import EngineConfig, VlaEngine
 from services.vla_server.server import ServerThread, VlaServer, VlaServerConfig
 

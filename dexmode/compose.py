@@ -7,6 +7,7 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import yaml
 
@@ -60,16 +61,54 @@ def _duration(value: str | int | float | None, default: float) -> float:
     return float(m[1]) * scale
 
 
+def read_env_file(path: Path, required: bool = True) -> dict[str, str]:
+    """``KEY=VALUE`` lines of an env file (compose's format, via python-dotenv); {} for a missing optional one."""
+    from dotenv import dotenv_values
+
+    if not path.is_file():
+        if required:
+            raise ValueError(f"env file {path} not found")
+        return {}
+    return {k: v for k, v in dotenv_values(path).items() if v is not None}
+
+
+def _environment(svc: Mapping[str, Any], env: Mapping[str, str], base: Path) -> dict[str, str]:
+    """A service's environment as compose builds it: its ``env_file`` s in order, then ``environment``.
+
+    ``environment`` may be a mapping or a list of ``KEY=VALUE``; a bare ``KEY`` takes the caller's value.
+    """
+    out: dict[str, str] = {}
+    files = svc.get("env_file") or []
+    for item in [files] if isinstance(files, str | dict) else files:
+        entry = {"path": item} if isinstance(item, str) else item
+        out.update(read_env_file(base / interpolate(str(entry["path"]), env), bool(entry.get("required", True))))
+    raw = svc.get("environment") or {}
+    if isinstance(raw, list):
+        pairs: list[tuple[str, Any]] = []
+        for item in raw:
+            key, sep, value = str(item).partition("=")
+            if sep:
+                pairs.append((key, value))
+            elif key in env:
+                pairs.append((key, env[key]))
+        raw = dict(pairs)
+    out.update({k: interpolate(str(v), env) for k, v in raw.items() if v is not None})
+    return out
+
+
 def load_compose(path: Path = COMPOSE_FILE, env: Mapping[str, str] | None = None) -> dict[str, ServiceSpec]:
-    """Parse the compose file into ``ServiceSpec`` s, in file order."""
-    env = dict(os.environ if env is None else env)
+    """Parse the compose file into ``ServiceSpec`` s, in file order.
+
+    Interpolation reads ``env`` (default: this process's environment) over the ``.env`` beside the file.
+    """
+    env = {**read_env_file(path.parent / ".env", required=False), **(os.environ if env is None else env)}
     doc = yaml.safe_load(path.read_text())
     specs: dict[str, ServiceSpec] = {}
     for name, svc in doc["services"].items():
         cmd = svc.get("command", [])
         if isinstance(cmd, str):
             cmd = cmd.split()
-        environment = {k: interpolate(str(v), env) for k, v in (svc.get("environment") or {}).items()}
+        environment = _environment(svc, env, path.parent)
         deps = svc.get("depends_on") or []
         hc = svc.get("healthcheck") or {}
         test = list(hc.get("test") or [])

@@ -7,29 +7,17 @@ line every second; at the end a head-camera GIF and a plot read back from the ep
 
 from __future__ import annotations
 
-import json
 import os
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 from typing import Any
 
 from services.common import embodiment as emb
+from services.common.tasks import DEMO_TASK
 
 REPO = Path(__file__).resolve().parent.parent
 DEMO_CHECKPOINT = REPO / "services/vla_server/checkpoints/demo_tiny"
 GATEWAY = "http://127.0.0.1:8080"
-
-
-def _http(method: str, path: str, body: dict | None = None, timeout: float = 30.0) -> tuple[int, Any]:
-    data = json.dumps(body).encode() if body is not None else None
-    req = urllib.request.Request(GATEWAY + path, data=data, method=method, headers={"content-type": "application/json"})
-    try:
-        with urllib.request.urlopen(req, timeout=timeout) as resp:  # noqa: S310 (loopback)
-            return resp.status, json.loads(resp.read() or b"null")
-    except urllib.error.HTTPError as err:
-        return err.code, json.loads(err.read() or b"null")
 
 
 def demo_instruction(seed: int) -> str:
@@ -63,7 +51,9 @@ def _line(snap: dict[str, Any]) -> str:
 def run_autonomous_demo(out: Path, seconds: float = 10.0, seed: int = 1000) -> int:
     from dexmode.launcher import Launcher, LaunchError
     from dexmode.report import load_series, plot_episode, write_gif
+    from services.common.clients.robot import RobotGatewayClient
     from services.common.episode_log import EpisodeReader
+    from services.common.errors import DexmodeError
     from services.common.store import store_dir
 
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -79,23 +69,24 @@ def run_autonomous_demo(out: Path, seconds: float = 10.0, seed: int = 1000) -> i
     try:
         instruction = demo_instruction(seed)
         spec = {
-            "task": "tabletop_pick",
+            "task": DEMO_TASK,
             "instruction": instruction,
             "mode": "autonomous",
             "seed": seed,
             "max_steps": int(round(seconds * emb.CONTROL_HZ)),
             "policy": {"copilot_hand": "right", "skill": "hold"},
         }
-        code, body = _http("POST", "/v1/episodes", spec)
-        if code != 201:
-            print(f"[demo] POST /v1/episodes answered {code}: {body}")
+        gateway = RobotGatewayClient(GATEWAY, grpc_target=None, timeout=30.0)
+        try:
+            snap = gateway.create_episode(spec)
+        except DexmodeError as exc:  # "POST /v1/episodes answered <status>: <detail>", or unreachable
+            print(f"[demo] {exc}")
             return 1
-        eid = body["id"]
+        eid = snap["id"]
         print(f"[demo] episode {eid}: {instruction!r} (seed {seed}, {spec['max_steps']} ticks at {emb.CONTROL_HZ} Hz)")
-        snap = body
         while True:
             time.sleep(1.0)
-            _, snap = _http("GET", f"/v1/episodes/{eid}")
+            snap = gateway.get_episode(eid)
             print(_line(snap), flush=True)
             if snap.get("status") not in ("running", "starting", "pending"):
                 break

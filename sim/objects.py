@@ -7,6 +7,7 @@ from typing import Final, Literal
 
 import numpy as np
 
+from services.common.names import lookup
 from sim.hand import ARM_CONTYPE, HAND_CONTYPE, OBJECT_CONTYPE, WORLD_CONTYPE
 
 OBJECT_DEFAULTS: Final = f"""
@@ -111,10 +112,9 @@ def object_body(spec: ObjectSpec, name: str, pos: str, scale: float = 1.0) -> st
 
 
 def get_object(name: str) -> ObjectSpec:
-    """Look up an object; a typo gets the closest names in the error."""
-    try:
-        return OBJECTS[name]
-    except KeyError:
-        import difflib
+    """Look up an object.
 
-        raise KeyError(f"unknown object {name!r}; did you mean {difflib.get_close_matches(name, OBJECTS)}?") from None
+    Raises:
+        UnknownNameError: no object has that name (a ``KeyError``); the message offers the closest.
+    """
+    return lookup(OBJECTS, name, "object")

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from typing import Final, Literal
 
+from services.common.names import lookup
+
 Side = Literal["left", "right"]
 SIDES: Final[tuple[Side, Side]] = ("left", "right")
 
@@ -105,14 +107,12 @@ def hand_slice(side: Side) -> slice:
 
 
 def joint_index(name: str) -> int:
-    """Index of a joint in the state vector; a typo gets the closest names in the error."""
-    try:
-        return _JOINT_INDEX[name]
-    except KeyError:
-        import difflib
+    """Index of a joint in the state vector.
 
-        close = difflib.get_close_matches(name, JOINT_NAMES, n=3)
-        raise KeyError(f"unknown joint {name!r}; did you mean {close}?") from None
+    Raises:
+        UnknownNameError: no joint has that name; the message offers the closest.
+    """
+    return lookup(_JOINT_INDEX, name, "joint")
 
 
 _JOINT_INDEX: Final = {n: i for i, n in enumerate(JOINT_NAMES)}

@@ -8,28 +8,15 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any
 
 import numpy as np
 
 from services.common import embodiment as emb
+from services.common.arrays import frozen_array
 from services.common.codec import decode_images, decode_tensor, encode_images_into, encode_tensor
 from services.common.errors import ValidationError
 from services.common.proto_gen.dexmode.v1 import copilot_pb2, vla_pb2
-
-
-def _vector(name: str, value: Any, shape: tuple[int, ...], *, finite: bool = True) -> np.ndarray:
-    """Return ``value`` as a read-only float32 array of exactly ``shape`` or raise ValidationError."""
-    arr = np.asarray(value)
-    if arr.shape != shape:
-        raise ValidationError(name, f"expected shape {list(shape)}, got {list(arr.shape)}")
-    if arr.dtype.kind not in "fiu":
-        raise ValidationError(name, f"expected a real-valued array, got dtype {arr.dtype}")
-    arr = np.array(arr, dtype=np.float32, copy=True)
-    if finite and not np.isfinite(arr).all():
-        raise ValidationError(name, "contains NaN or Inf")
-    arr.flags.writeable = False
-    return arr
+from services.common.skills import DEFAULT_AXIS, DEFAULT_SKILL
 
 
 def _check_side(side: str) -> None:
@@ -70,9 +57,9 @@ class Observation:
                 raise ValidationError(f"images[{name}]", f"expected [H, W, 3] uint8, got {list(arr.shape)} {arr.dtype}")
             imgs[cam] = arr
         object.__setattr__(self, "images", MappingProxyType(imgs))
-        object.__setattr__(self, "state", _vector("state", self.state, (emb.STATE_DIM,)))
-        object.__setattr__(self, "force", _vector("force", self.force, (emb.FORCE_DIM,)))
-        object.__setattr__(self, "tactile", _vector("tactile", self.tactile, (emb.TACTILE_DIM,)))
+        object.__setattr__(self, "state", frozen_array("state", self.state, (emb.STATE_DIM,)))
+        object.__setattr__(self, "force", frozen_array("force", self.force, (emb.FORCE_DIM,)))
+        object.__setattr__(self, "tactile", frozen_array("tactile", self.tactile, (emb.TACTILE_DIM,)))
         if not isinstance(self.prompt, str):
             raise ValidationError("prompt", f"expected str, got {type(self.prompt).__name__}")
 
@@ -125,7 +112,7 @@ class ActionChunk:
         arr = np.asarray(self.actions)
         if arr.ndim != 2 or arr.shape[1] != emb.ACTION_DIM or arr.shape[0] < 1:
             raise ValidationError("actions", f"expected [H, {emb.ACTION_DIM}], got {list(arr.shape)}")
-        object.__setattr__(self, "actions", _vector("actions", arr, arr.shape))
+        object.__setattr__(self, "actions", frozen_array("actions", arr, arr.shape))
         object.__setattr__(self, "expert_counts", np.asarray(self.expert_counts, dtype=np.float32).reshape(-1))
 
     @property
@@ -176,16 +163,16 @@ class HandObservation:
     joint_pos: np.ndarray
     prev_target: np.ndarray
     tactile: np.ndarray
-    skill: str = "hold"
-    axis: str = "z+"
+    skill: str = DEFAULT_SKILL
+    axis: str = DEFAULT_AXIS
     step: int = 0
     timestamp: float = 0.0
 
     def __post_init__(self) -> None:
         _check_side(self.side)
-        object.__setattr__(self, "joint_pos", _vector("joint_pos", self.joint_pos, (emb.HAND_DOF,)))
-        object.__setattr__(self, "prev_target", _vector("prev_target", self.prev_target, (emb.HAND_DOF,)))
-        object.__setattr__(self, "tactile", _vector("tactile", self.tactile, (emb.TACTILE_PER_HAND,)))
+        object.__setattr__(self, "joint_pos", frozen_array("joint_pos", self.joint_pos, (emb.HAND_DOF,)))
+        object.__setattr__(self, "prev_target", frozen_array("prev_target", self.prev_target, (emb.HAND_DOF,)))
+        object.__setattr__(self, "tactile", frozen_array("tactile", self.tactile, (emb.TACTILE_PER_HAND,)))
 
     def to_proto(self) -> copilot_pb2.HandObservation:
         return copilot_pb2.HandObservation(
@@ -227,8 +214,8 @@ class HandCommand:
 
     def __post_init__(self) -> None:
         _check_side(self.side)
-        object.__setattr__(self, "target", _vector("target", self.target, (emb.HAND_DOF,)))
-        object.__setattr__(self, "delta", _vector("delta", self.delta, (emb.HAND_DOF,)))
+        object.__setattr__(self, "target", frozen_array("target", self.target, (emb.HAND_DOF,)))
+        object.__setattr__(self, "delta", frozen_array("delta", self.delta, (emb.HAND_DOF,)))
 
     def to_proto(self) -> copilot_pb2.HandCommand:
         return copilot_pb2.HandCommand(

@@ -5,6 +5,7 @@ dexmode train copilot-experts --skill rotate --expert pingpong=DIR --expert tenn
 dexmode eval copilot --skill rotate --trials 30 --json
 dexmode serve copilot --port 50061
 dexmode copilot ping --target HOST:PORT --json
+dexmode copilot skills [--target HOST:PORT]
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ from pathlib import Path
 
 import typer
 
+from services.common.skills import SKILL_NAMES, TRAINED_SKILL
+
 train_app = typer.Typer(help="Train an IMCopilot skill (PPO teacher, then the distilled student).")
 experts_app = typer.Typer(help="Join per-object IMCopilot runs into one skill behind a router.")
 eval_app = typer.Typer(help="Evaluate an IMCopilot skill: the Table-I analog per object.")
@@ -26,7 +29,7 @@ ping_app = typer.Typer(help="Talk to a running copilot server.", no_args_is_help
 
 @train_app.command("copilot")
 def train(
-    skill: str = typer.Option("rotate", help="rotate | hold"),
+    skill: str = typer.Option(TRAINED_SKILL, help=" | ".join(SKILL_NAMES)),
     object_: str = typer.Option("all", "--object", help="pingpong | tennis | apple | all (one policy across them)"),
     steps: int = typer.Option(20_000_000, help="teacher env-steps (PPO)"),
     student_steps: int = typer.Option(2_000_000, help="student env-steps (distillation); 0 skips the student"),
@@ -54,9 +57,9 @@ def train(
     init_std: float = typer.Option(None, help="initial action noise std (default 0.4; 0.15 for student-rl)"),
 ) -> None:
     """Train ``skill``; writes CSV + TensorBoard metrics (each reward term) and the shipped checkpoint."""
-    from services.copilot_server.student import StudentConfig
-    from services.copilot_server.teacher import TeacherConfig
-    from services.copilot_server.train import TrainOptions, run
+    from services.copilot_server.training.student import StudentConfig
+    from services.copilot_server.training.teacher import TeacherConfig
+    from services.copilot_server.training.train import TrainOptions, run
 
     if phase not in ("teacher", "student", "both", "student-rl"):
         raise typer.BadParameter(f"unknown phase {phase!r}", param_hint="--phase")
@@ -96,7 +99,7 @@ def train(
 
 @experts_app.command("copilot-experts")
 def train_experts(
-    skill: str = typer.Option("rotate", help="the skill the experts were trained for"),
+    skill: str = typer.Option(TRAINED_SKILL, help="the skill the experts were trained for"),
     expert: list[str] = typer.Option(..., help="NAME=SKILL_DIR, one per object, e.g. pingpong=runs/pp/ckpt/rotate"),
     out: Path = typer.Option(
         None, help="checkpoint root to write into (default: out/copilot/checkpoints; the shipped root only if given)"
@@ -109,7 +112,7 @@ def train_experts(
 ) -> None:
     """Join per-object runs into one skill: their students behind a router trained to recognise the object."""
     from services.copilot_server.checkpoint import OUTPUT_ROOT
-    from services.copilot_server.experts import RouterOptions, compose
+    from services.copilot_server.training.router import RouterOptions, compose
 
     sources: dict[str, Path] = {}
     for item in expert:
@@ -130,7 +133,7 @@ def train_experts(
 
 @eval_app.command("copilot")
 def evaluate(
-    skill: str = typer.Option("rotate"),
+    skill: str = typer.Option(TRAINED_SKILL, help=" | ".join(SKILL_NAMES)),
     trials: int = typer.Option(30, help="trials per object"),
     axis: str = typer.Option("z+", help="target axis for rotate"),
     objects: str = typer.Option("pingpong,tennis,apple"),
@@ -146,7 +149,7 @@ def evaluate(
     checkpoints: Path = typer.Option(None, help="checkpoint root to evaluate (default: the shipped checkpoints)"),
 ) -> None:
     """Success (≥ 2π about the axis within 20 s, no drop), drop rate and mean rad/s per object."""
-    from services.copilot_server.evaluate import EvalOptions, format_table, run_eval
+    from services.copilot_server.training.evaluate import EvalOptions, format_table, run_eval
 
     opts = EvalOptions(
         skill=skill,
@@ -241,9 +244,38 @@ def ping(
 
 
 @ping_app.command("skills")
-def skills(target: str = typer.Option("127.0.0.1:50061"), timeout: float = typer.Option(3.0)) -> None:
-    """List the skills a server serves, as JSON."""
+def skills(
+    target: str = typer.Option(None, help="HOST:PORT of a copilot server; without it, the skill registry"),
+    as_json: bool = typer.Option(True, "--json/--text", help="JSON (default) or one line per skill"),
+    timeout: float = typer.Option(3.0),
+) -> None:
+    """The skills a server serves (``--target``), or every skill the registry defines (no server needed)."""
+    rows = _registry_skills() if target is None else _served_skills(target, timeout)
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2))
+        return
+    for row in rows:
+        typer.echo("  ".join(f"{k}={v}" for k, v in row.items()))
+
+
+def _registry_skills() -> list[dict[str, object]]:
+    from services.common.skills import SKILLS
+
+    return [
+        {
+            "name": s.name,
+            "axes": list(s.axes),
+            "axis_agnostic": s.axis_agnostic,
+            "success": s.success,
+            "success_text": s.success_text,
+            "description": s.description,
+        }
+        for s in SKILLS.values()
+    ]
+
+
+def _served_skills(target: str, timeout: float) -> list[dict[str, object]]:
     from services.common.clients.copilot import CopilotClient
 
     with CopilotClient(target, timeout=timeout, token=os.environ.get("DEXMODE_COPILOT_TOKEN") or None) as client:
-        typer.echo(json.dumps([s.__dict__ | {"axes": list(s.axes)} for s in client.list_skills()], indent=2))
+        return [s.__dict__ | {"axes": list(s.axes)} for s in client.list_skills()]

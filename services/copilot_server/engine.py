@@ -13,7 +13,6 @@ even when the gateway clipped or overrode the previous command.
 
 from __future__ import annotations
 
-import difflib
 import threading
 import time
 from collections import deque
@@ -26,6 +25,7 @@ from jaxtyping import Float
 from prometheus_client import Counter, Gauge, Histogram
 
 from services.common.errors import ValidationError
+from services.common.names import lookup
 from services.common.types import HandCommand, HandObservation
 from services.copilot_server.checkpoint import AXES, ObsSpec, SkillConfig, available_skills
 from services.copilot_server.experts import ExpertMixture, load_student_policy
@@ -140,12 +140,7 @@ class CopilotEngine:
 
     def skill(self, name: str, axis: str) -> Skill:
         """The skill called ``name``, checking that it serves ``axis``; ValidationError names the field."""
-        if name not in self.skills:
-            close = difflib.get_close_matches(name, list(self.skills), n=2)
-            raise ValidationError(
-                "skill", f"unknown skill {name!r}; served: {sorted(self.skills)}; did you mean {close}?"
-            )
-        sk = self.skills[name]
+        sk = lookup(self.skills, name, "skill")  # UnknownNameError: a ValidationError on field "skill"
         if sk.config.axis_agnostic and (axis in AXES or axis in ("", "none")):
             return sk
         if axis not in sk.config.axes:

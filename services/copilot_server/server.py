@@ -3,7 +3,7 @@
     asyncio.run(serve(ServeOptions(port=50061)))
 
 Health turns SERVING only after every skill has been loaded and stepped once (warm); SIGTERM turns it
-NOT_SERVING, lets open calls finish, then stops with the grace period (``services/common/grpc_server.py``).
+NOT_SERVING, lets open calls finish, then stops with the grace period (``services/common/grpc_server/``).
 """
 
 from __future__ import annotations

@@ -14,10 +14,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.common.errors import ConflictError, DexmodeError, NotFoundError, UnavailableError, ValidationError
+from services.common.skills import SKILL_NAMES
 from services.robot_gateway.config import EpisodeSpec
 from services.robot_gateway.core import GatewayCore
 from services.robot_gateway.metrics import render_metrics
 
+SkillName = Literal[SKILL_NAMES]  # type: ignore[valid-type]  # the registry's names: an enum in the OpenAPI document
 PROBLEM = "application/problem+json"
 _STATUS = {ValidationError: 422, NotFoundError: 404, ConflictError: 409, UnavailableError: 503}
 
@@ -27,7 +29,7 @@ class PolicyOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     copilot_hand: Literal["left", "right"] | None = None
-    skill: Literal["hold", "rotate"] | None = None
+    skill: SkillName | None = None  # type: ignore[valid-type]
     axis: str | None = Field(default=None, pattern=r"^[xyz][+-]$")
     chunk_threshold: int = Field(default=25, ge=1, le=10_000)
     temporal_ensemble: bool = False

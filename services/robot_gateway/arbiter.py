@@ -19,18 +19,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.common import embodiment as emb
+from services.common.teleop import TeleopTargets
 
 MODES = ("autonomous", "teleop", "shared")
 TRIGGER_THRESHOLD = 0.5
-
-
-@dataclass(frozen=True)
-class TeleopTargets:
-    """The operator's latest targets; a group never set is None (keeps its previous target)."""
-
-    arm: np.ndarray | None = None  # [14]
-    hand: np.ndarray | None = None  # [44]
-    body: np.ndarray | None = None  # [5]
 
 
 @dataclass(frozen=True)

@@ -22,37 +22,44 @@ def _opt(help: str, env: str | None = None) -> typer.models.OptionInfo:
 
 @app.command("serve")
 def serve(
-    backend: Annotated[str, _opt("Backend: mujoco | hardware | null.", "BACKEND")] = "mujoco",
-    scene: Annotated[str, _opt("Sim scene (mujoco, reference driver).", "SCENE")] = "tabletop",
+    backend: Annotated[str | None, _opt("Backend: mujoco | hardware | null (default mujoco).", "BACKEND")] = None,
+    scene: Annotated[str | None, _opt("Sim scene (mujoco, reference driver; default tabletop).", "SCENE")] = None,
     port: Annotated[int, _opt("REST port.", "PORT")] = 8080,
     grpc_port: Annotated[int, _opt("Teleop gRPC port.", "GRPC_PORT")] = 50071,
     host: Annotated[str, _opt("Bind address.", "HOST")] = "0.0.0.0",
-    vla_target: Annotated[str, _opt("VLA gRPC target ('' = none).", "VLA_TARGET")] = "dns:///127.0.0.1:50051",
-    copilot_target: Annotated[
-        str, _opt("Copilot gRPC target ('' = none).", "COPILOT_TARGET")
-    ] = "dns:///127.0.0.1:50061",
-    redis_url: Annotated[str, _opt("Episode log Redis (unset: $REDIS_URL, else embedded).")] = "",
-    clock: Annotated[str, _opt("mujoco clock: realtime | lockstep.", "CLOCK")] = "realtime",
-    control_hz: Annotated[float, _opt("Control rate (Hz).", "CONTROL_HZ")] = 50.0,
-    robot_id: Annotated[str, _opt("Robot name (metrics, logs).", "ROBOT_ID")] = "robot0",
-    driver_address: Annotated[str, _opt("hardware: driver socket unix:/path | tcp:host:port.", "DRIVER_ADDRESS")] = "",
-    driver_spawn: Annotated[str, _opt("hardware: spawn the reference driver (mujoco | null).", "DRIVER_SPAWN")] = "",
+    vla_target: Annotated[str | None, _opt("VLA gRPC target ('' = none).", "VLA_TARGET")] = None,
+    copilot_target: Annotated[str | None, _opt("Copilot gRPC target ('' = none).", "COPILOT_TARGET")] = None,
+    redis_url: Annotated[str, _opt("Episode log Redis (unset: $REDIS_URL, else the embedded store).")] = "",
+    clock: Annotated[str | None, _opt("null/mujoco clock: realtime | lockstep (default realtime).", "CLOCK")] = None,
+    control_hz: Annotated[float | None, _opt("Control rate (Hz; default 50).", "CONTROL_HZ")] = None,
+    robot_id: Annotated[str | None, _opt("Robot name (metrics, logs).", "ROBOT_ID")] = None,
+    driver_address: Annotated[
+        str | None, _opt("hardware: driver socket unix:/path | tcp:host:port.", "DRIVER_ADDRESS")
+    ] = None,
+    driver_spawn: Annotated[
+        str | None, _opt("hardware: spawn the reference driver (mujoco | null).", "DRIVER_SPAWN")
+    ] = None,
     log_level: Annotated[str, _opt("Log level.", "LOG_LEVEL")] = "info",
 ) -> None:
-    """Serve one robot: REST /v1 episodes on --port, Teleop gRPC on --grpc-port; SIGTERM stops cleanly."""
+    """Serve one robot: REST /v1 episodes on --port, Teleop gRPC on --grpc-port; SIGTERM stops cleanly.
+
+    Settings not given as flags come from ``DEXMODE_ROBOT_*`` (a backend's own from ``DEXMODE_ROBOT_<BACKEND>_*``)
+    and ``.env``.
+    """
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering unless told otherwise
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s robot_gateway %(levelname)s %(name)s: %(message)s")
     from services.common.errors import DexmodeError
+    from services.robot_gateway.backends import backend_options
     from services.robot_gateway.config import GatewayConfig
     from services.robot_gateway.server import serve as run
 
     try:
-        cfg = GatewayConfig.from_env(
-            robot_id=robot_id, backend=backend, scene=scene, clock=clock, control_hz=control_hz,
-            vla_target=vla_target, copilot_target=copilot_target, driver_address=driver_address,
-            driver_spawn=driver_spawn, redis_url=redis_url or os.environ.get("REDIS_URL", ""),
+        cfg = GatewayConfig.load(
+            robot_id=robot_id, backend=backend, control_hz=control_hz, vla_target=vla_target,
+            copilot_target=copilot_target, redis_url=redis_url or os.environ.get("REDIS_URL", ""),
         )  # fmt: skip
-        run(cfg, host, port, grpc_port)
+        opts = backend_options(cfg.backend, scene=scene, clock=clock, address=driver_address, spawn=driver_spawn)
+        run(cfg, host, port, grpc_port, options=opts)
     except DexmodeError as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(1) from None

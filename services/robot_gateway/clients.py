@@ -13,6 +13,7 @@ from services.robot_gateway.scheduler import InferFn
 
 log = logging.getLogger(__name__)
 MakeInfer = Callable[[EpisodeSpec], InferFn]
+"""Per episode, the VLA chunk source (seeded and configured from the episode)."""
 
 
 def vla_infer_factory(cfg: GatewayConfig) -> tuple[MakeInfer, Callable[[], None]]:

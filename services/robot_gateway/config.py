@@ -1,55 +1,23 @@
-"""Gateway and episode configuration: frozen dataclasses, a task registry, env-var parsing."""
+"""Gateway and episode configuration: frozen values; the gateway's settings from flags, env and ``.env``.
+
+Tasks and skills are the common registries' (``services.common.tasks``, ``services.common.skills``); a backend's
+own options are its own (``services.robot_gateway.backends.options``).
+"""
 
 from __future__ import annotations
 
-import difflib
-import os
-from dataclasses import dataclass, field, fields, replace
-from typing import Any
+from dataclasses import dataclass, fields
+from typing import Annotated, Any, Self
+
+import pydantic
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from services.common import embodiment as emb
 from services.common.errors import ValidationError
+from services.common.names import check_name
+from services.common.skills import SKILL_NAMES
+from services.common.tasks import task_info
 from services.robot_gateway.arbiter import MODES
-
-SKILLS = ("hold", "rotate")
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    """What a task implies for the gateway: its scene and which hand the VLA trigger hands to the copilot."""
-
-    scene: str = "tabletop"
-    copilot_hand: str | None = "right"
-    skill: str = "hold"
-    axis: str = "z+"
-    success: str | None = None
-    """``lift``: an object rose >= 5 cm; ``rotate``: turned >= 2π without a drop; None: not judged."""
-
-    def judge(self, metrics: dict[str, float]) -> bool | None:
-        """Success from the backend's task metrics; None when the task or the backend cannot tell."""
-        if self.success == "lift" and "max_object_lift_m" in metrics:
-            return metrics["max_object_lift_m"] >= 0.05
-        if self.success == "rotate" and "rotation_rad" in metrics:
-            return abs(metrics["rotation_rad"]) >= 2 * 3.141592653589793 and not metrics.get("dropped", 0.0)
-        return None
-
-
-TASKS: dict[str, TaskSpec] = {
-    "tabletop_pick": TaskSpec("tabletop", "right", "hold", "z+", "lift"),
-    "tabletop_pick_left": TaskSpec("tabletop", "left", "hold", "z+", "lift"),
-    "tabletop_rotate": TaskSpec("tabletop", "right", "rotate", "z+", None),
-    "inhand_rotate": TaskSpec("inhand/tennis", "right", "rotate", "z+", "rotate"),
-    "idle": TaskSpec("tabletop", None, "hold", "z+", None),
-}
-"""Named tasks; an episode names one and may override its copilot options."""
-
-
-def task_spec(name: str) -> TaskSpec:
-    """Look a task up; a typo gets the closest names."""
-    if name not in TASKS:
-        close = difflib.get_close_matches(name, list(TASKS), n=3)
-        raise ValidationError("task", f"unknown task {name!r}; did you mean {close}? (known: {sorted(TASKS)})")
-    return TASKS[name]
 
 
 @dataclass(frozen=True)
@@ -57,7 +25,7 @@ class EpisodeSpec:
     """One episode as POSTed to ``/v1/episodes`` (DESIGN §4), validated on construction.
 
     Attributes:
-        task: a name in :data:`TASKS`.
+        task: a name in ``services.common.tasks.TASKS``.
         instruction: the language prompt for the VLA.
         mode: ``autonomous`` | ``teleop`` | ``shared``.
         seed: backend reset seed (and VLA sampling seed base).
@@ -87,7 +55,7 @@ class EpisodeSpec:
     real_time_chunking: bool = False
 
     def __post_init__(self) -> None:
-        spec = task_spec(self.task)
+        spec = task_info(self.task)
         if self.mode not in MODES:
             raise ValidationError("mode", f"expected one of {list(MODES)}, got {self.mode!r}")
         if not 1 <= self.max_steps <= 10_000_000:
@@ -105,8 +73,7 @@ class EpisodeSpec:
             raise ValidationError("copilot_hand", f"expected one of {list(emb.SIDES)}, got {self.copilot_hand!r}")
         if self.needs_vla and not self.instruction.strip():
             raise ValidationError("instruction", f"a {self.mode} episode needs an instruction for the VLA")
-        if self.skill not in SKILLS:
-            raise ValidationError("skill", f"expected one of {list(SKILLS)}, got {self.skill!r}")
+        check_name(str(self.skill), SKILL_NAMES, "skill")
 
     @property
     def needs_vla(self) -> bool:
@@ -116,14 +83,12 @@ class EpisodeSpec:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-@dataclass(frozen=True)
-class GatewayConfig:
-    """How one gateway runs; every field has an env var ``DEXMODE_ROBOT_<FIELD>`` (see README).
+class GatewayConfig(BaseSettings):
+    """How one gateway runs: flags (keywords), then ``DEXMODE_ROBOT_<FIELD>`` variables, then ``.env``, then defaults.
 
     Attributes:
         robot_id: names the robot in metrics, logs and VLA requests.
-        backend / scene / backend_options: which backend to build (registry name) and with what.
-        clock: ``realtime`` | ``lockstep`` (mujoco); hardware always runs in wall time.
+        backend: registry name of the backend; its options are its own (``DEXMODE_ROBOT_<BACKEND>_*``).
         control_hz: loop rate.
         vla_target / copilot_target: gRPC targets (``dns:///host:port`` for round-robin).
         vla_deadline_s: per-request deadline.
@@ -131,68 +96,46 @@ class GatewayConfig:
         copilot_hz: copilot observation rate when the server does not declare one.
         copilot_stale_s: a copilot target older than this is not used (hold).
         teleop_timeout_s: operator targets older than this are not used (hold).
-        max_delta: per-tick joint delta limit (rad).
         lockstep_latency_ticks: in lockstep, a fixed chunk latency (ticks) instead of the measured one.
-        driver_address / driver_spawn: hardware driver socket, and the robot of a spawned reference driver.
-        redis_url: episode log Redis (empty: ``REDIS_URL``, else an embedded server).
+        redis_url: episode log Redis (empty: ``REDIS_URL``, else the embedded store).
     """
+
+    model_config = SettingsConfigDict(
+        env_prefix="DEXMODE_ROBOT_", frozen=True, extra="ignore", env_file=".env", env_file_encoding="utf-8"
+    )
 
     robot_id: str = "robot0"
     backend: str = "mujoco"
-    scene: str = "tabletop"
-    backend_options: dict[str, Any] = field(default_factory=dict)
-    clock: str = "realtime"
-    control_hz: float = float(emb.CONTROL_HZ)
+    control_hz: float = pydantic.Field(float(emb.CONTROL_HZ), gt=0)
     vla_target: str = "dns:///127.0.0.1:50051"
     copilot_target: str = "dns:///127.0.0.1:50061"
     vla_deadline_s: float = 2.0
     image_hz: float = float(emb.DATASET_IMAGE_HZ)
-    log_cameras: tuple[str, ...] = ("head_left",)
+    log_cameras: Annotated[tuple[str, ...], NoDecode] = ("head_left",)
     log_image_size: int = 224
     copilot_hz: float = 20.0
     copilot_stale_s: float = 0.25
     teleop_timeout_s: float = 0.25
-    max_delta: float = 0.05
     lockstep_latency_ticks: int | None = None
-    driver_address: str = ""
-    driver_spawn: str = ""
     redis_url: str = ""
 
-    def backend_kwargs(self) -> dict[str, Any]:
-        """Keyword options for the registered backend, from this config."""
-        opts: dict[str, Any] = {"control_hz": self.control_hz}
-        if self.backend == "mujoco":
-            opts.update(scene=self.scene, clock=self.clock, lockstep_latency_ticks=self.lockstep_latency_ticks)
-        elif self.backend == "hardware":
-            opts.update(address=self.driver_address, spawn=self.driver_spawn or None, scene=self.scene)
-        elif self.backend == "null":
-            opts.update(clock=self.clock, max_delta=self.max_delta)
-        return {**opts, **self.backend_options}
+    @pydantic.field_validator("log_cameras", mode="before")
+    @classmethod
+    def _comma_list(cls, value: Any) -> Any:
+        if isinstance(value, str):  # DEXMODE_ROBOT_LOG_CAMERAS=head_left,wrist_right
+            return tuple(x.strip() for x in value.split(",") if x.strip())
+        return value
 
     @classmethod
-    def from_env(cls, env: dict[str, str] | None = None, **overrides: Any) -> GatewayConfig:
-        """Defaults, then ``DEXMODE_ROBOT_*`` variables, then explicit overrides (CLI flags)."""
-        env = dict(os.environ if env is None else env)
-        values: dict[str, Any] = {}
-        for f in fields(cls):
-            raw = env.get(f"DEXMODE_ROBOT_{f.name.upper()}")
-            if raw is None or f.name == "backend_options":
-                continue
-            values[f.name] = _parse(f.name, raw, getattr(cls(), f.name))
-        cfg = replace(cls(), **values)
-        return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+    def load(cls, **flags: Any) -> Self:
+        """Settings from flags (None = not given), env vars, ``.env`` and defaults.
 
-
-def _parse(name: str, raw: str, default: Any) -> Any:
-    try:
-        if isinstance(default, bool):
-            return raw.lower() in ("1", "true", "yes", "on")
-        if isinstance(default, float):
-            return float(raw)
-        if isinstance(default, int) or (default is None and name.endswith("ticks")):
-            return int(raw)
-        if isinstance(default, tuple):
-            return tuple(x.strip() for x in raw.split(",") if x.strip())
-    except ValueError:
-        raise ValidationError(f"DEXMODE_ROBOT_{name.upper()}", f"cannot parse {raw!r}") from None
-    return raw
+        Raises:
+            ValidationError: a value that does not parse, named by its env var (one line).
+        """
+        try:
+            return cls(**{k: v for k, v in flags.items() if v is not None})
+        except pydantic.ValidationError as err:
+            first = err.errors()[0]
+            name = str(first["loc"][0]) if first["loc"] else "?"
+            raise ValidationError(f"DEXMODE_ROBOT_{name.upper()}", first["msg"]) from None

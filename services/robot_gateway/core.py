@@ -14,15 +14,14 @@ from collections.abc import Callable
 from typing import Any
 
 from services.common.errors import ConflictError, NotFoundError, ValidationError
+from services.common.tasks import task_info
+from services.common.teleop import Pedals
 from services.robot_gateway.backends.base import RobotBackend
-from services.robot_gateway.config import EpisodeSpec, GatewayConfig, task_spec
+from services.robot_gateway.clients import MakeInfer
+from services.robot_gateway.config import EpisodeSpec, GatewayConfig
 from services.robot_gateway.loop import ControlLoop, LoopDeps, OpenCopilot
-from services.robot_gateway.scheduler import InferFn
 from services.robot_gateway.sinks import EpisodeSink, MemorySink, TeeSink
-from services.robot_gateway.teleop import FeedbackHub, Pedals, TeleopInbox
-
-MakeInfer = Callable[[EpisodeSpec], InferFn]
-"""Per episode, the VLA chunk source (seeded and configured from the episode)."""
+from services.robot_gateway.teleop import FeedbackHub, TeleopInbox
 
 SinkFactory = Callable[[str, EpisodeSpec], EpisodeSink]
 """(episode id, spec) -> the episode log sink for it."""
@@ -100,8 +99,8 @@ class GatewayCore:
             if not self.backend.connected:
                 raise ConflictError("the robot backend is not connected")
             scene = self.backend.info().get("scene")
-            if scene and task_spec(spec.task).scene != scene:
-                raise ValidationError("task", f"{spec.task!r} runs in scene {task_spec(spec.task).scene!r}; "
+            if scene and task_info(spec.task).scene != scene:
+                raise ValidationError("task", f"{spec.task!r} runs in scene {task_info(spec.task).scene!r}; "
                                       f"this robot serves {scene!r}")  # fmt: skip
             eid = time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:8]
             view = MemorySink(keep=200)

@@ -22,18 +22,21 @@ from typing import Any
 import numpy as np
 
 from services.common import embodiment as emb
+from services.common.skills import DEFAULT_AXIS, DEFAULT_SKILL
+from services.common.tasks import task_info
+from services.common.teleop import Feedback
 from services.common.types import Observation
 from services.robot_gateway import arbiter
 from services.robot_gateway.backends.base import RobotBackend, RobotState
 from services.robot_gateway.chunks import ChunkBuffer
-from services.robot_gateway.config import EpisodeSpec, GatewayConfig, task_spec
+from services.robot_gateway.config import EpisodeSpec, GatewayConfig
 from services.robot_gateway.copilot_hands import CopilotHands, OpenCopilot
 from services.robot_gateway.pacing import Pacer
 from services.robot_gateway.safety import SafetyLayer
 from services.robot_gateway.scheduler import ChunkScheduler, InferFn
 from services.robot_gateway.sinks import EpisodeSink, TickRecord
 from services.robot_gateway.stats import LoopStats
-from services.robot_gateway.teleop import Feedback, FeedbackHub, TeleopInbox
+from services.robot_gateway.teleop import FeedbackHub, TeleopInbox
 
 log = logging.getLogger(__name__)
 _NAN64 = np.full(emb.ACTION_DIM, np.nan, dtype=np.float32)
@@ -58,7 +61,7 @@ class ControlLoop:
     """Runs one episode on its own thread; :meth:`stop` ends it after the current tick."""
 
     def __init__(self, episode_id: str, spec: EpisodeSpec, cfg: GatewayConfig, deps: LoopDeps) -> None:
-        self.id, self.spec, self.cfg, self.d = episode_id, spec, cfg, deps
+        self.id, self.spec, self.cfg, self.deps = episode_id, spec, cfg, deps
         self.safety = SafetyLayer(deps.backend.limits())
         self.buffer = ChunkBuffer(ensemble=spec.temporal_ensemble)
         clock = deps.backend.clock
@@ -83,10 +86,10 @@ class ControlLoop:
         self._had_vla = False
         self._pedals: Any = None
         self._capture: tuple[RobotState, int, Future[Mapping[str, np.ndarray]]] | None = None
+        """An observation being captured: (state, step, frames so far)."""
         self._log_queue: deque[tuple[int, float, dict[str, np.ndarray], Future[Mapping[str, np.ndarray]] | None]]
         self._log_queue = deque()
-        """An observation being captured: (state, step, frames so far)."""
-        self._misses = getattr(deps.backend, "deadline_misses", 0)
+        self._misses = deps.backend.deadline_misses
         self._frames: dict[str, np.ndarray] = {}
         """The newest logged camera frames, for the operator's feedback."""
         self._last_sent = np.zeros(emb.STATE_DIM, dtype=np.float32)
@@ -119,7 +122,7 @@ class ControlLoop:
     def emit(self, kind: str, **fields: Any) -> None:
         """Log an event at the current step (loop thread only)."""
         self.stats.count_event(kind)
-        self.d.sink.event(kind, self.step, fields)
+        self.deps.sink.event(kind, self.step, fields)
 
     def post_event(self, kind: str, **fields: Any) -> None:
         """Log an event from another thread: the loop writes it at the start of its next tick."""
@@ -144,12 +147,12 @@ class ControlLoop:
             self._end()
 
     def _begin(self) -> None:
-        with self.d.backend_lock:
-            state = self.d.backend.reset(self.spec.seed)
+        with self.deps.backend_lock:
+            state = self.deps.backend.reset(self.spec.seed)
             self._warm_up()
         self._last_state = state
         self._last_sent = self.safety.hold(state.qpos)
-        self.emit("start", spec=self.spec.to_dict(), backend=self.d.backend.info(), dt=self.dt)
+        self.emit("start", spec=self.spec.to_dict(), backend=self.deps.backend.info(), dt=self.dt)
         if self.scheduler is not None:
             self.scheduler.start()
         elif self.spec.needs_vla:
@@ -160,9 +163,9 @@ class ControlLoop:
     def _warm_up(self) -> None:
         """Render once before the first tick: a renderer's first frame (GL context, buffers) is slow."""
         if self.scheduler is not None:
-            self.d.backend.render(emb.VLA_CAMERAS, emb.IMAGE_HEIGHT, emb.IMAGE_WIDTH)
+            self.deps.backend.render(emb.VLA_CAMERAS, emb.IMAGE_HEIGHT, emb.IMAGE_WIDTH)
         if self._image_every:
-            self.d.backend.render(self.cfg.log_cameras, self.cfg.log_image_size, self.cfg.log_image_size)
+            self.deps.backend.render(self.cfg.log_cameras, self.cfg.log_image_size, self.cfg.log_image_size)
 
     def _end(self) -> None:
         while self._posted:
@@ -176,14 +179,14 @@ class ControlLoop:
         if self.scheduler is not None:
             self.scheduler.stop(timeout=0.5)
         try:
-            with self.d.backend_lock:
-                self.task_metrics = self.d.backend.task_metrics()
+            with self.deps.backend_lock:
+                self.task_metrics = self.deps.backend.task_metrics()
         except Exception as exc:  # a backend that cannot measure: no verdict
             log.warning("task metrics: %s", exc)
-        self.success = task_spec(self.spec.task).judge(self.task_metrics)
+        self.success = task_info(self.spec.task).judge(self.task_metrics)
         self.emit("stop", status=self.status, reason=self.reason, steps=self.step, success=self.success,
                   task=self.task_metrics, summary=self.stats.summary())  # fmt: skip
-        self.d.sink.close()
+        self.deps.sink.close()
 
     def _warm_caches(self) -> None:
         """Run the tick's pure parts on the last tick's values (no side effects): see ``pacing``."""
@@ -207,16 +210,16 @@ class ControlLoop:
 
     def _tick(self) -> None:
         t0, c0 = time.perf_counter(), time.thread_time()
-        backend, step = self.d.backend, self.step
+        backend, step = self.deps.backend, self.step
         while self._posted:
             kind, fields = self._posted.popleft()
             self.emit(kind, **fields)
-        with self.d.backend_lock:
+        with self.deps.backend_lock:
             state = backend.read_state()
             images = self._maybe_request(state, step)
             vla = self._vla_action(step)
             composed, trigger = self._decide(state, vla, step)
-            if self.d.estop.is_set():
+            if self.deps.estop.is_set():
                 sent, flag = self.safety.hold(self._last_sent), "held"
                 composed = arbiter.Composed(sent, ("hold", "hold"), "hold")
             else:
@@ -225,7 +228,7 @@ class ControlLoop:
                 if rep.held:
                     self.emit("safety_hold", reason=rep.reason)
             sent = np.asarray(backend.send_command(sent), dtype=np.float32)
-            misses = getattr(backend, "deadline_misses", 0)  # hardware: commands applied late by the robot
+            misses = backend.deadline_misses  # hardware: commands applied late by the robot
             if misses > self._misses:
                 self._misses = misses
                 if self.stats.should_log("deadline_miss"):
@@ -255,7 +258,7 @@ class ControlLoop:
         if self._capture is None:
             if not sch.wants_observation(step, self.buffer):
                 return {}
-            frames = self.d.backend.render_async(emb.VLA_CAMERAS, emb.IMAGE_HEIGHT, emb.IMAGE_WIDTH)
+            frames = self.deps.backend.render_async(emb.VLA_CAMERAS, emb.IMAGE_HEIGHT, emb.IMAGE_WIDTH)
             self._capture = (state, step, frames)
         first, first_step, pending = self._capture
         if not (sch.lockstep or pending.done()):
@@ -284,14 +287,14 @@ class ControlLoop:
         self._trig_on = self._trigger.update(raw)
         # the trigger as the arbiter used it: c clipped to [0, 1], or the latched decision without a chunk
         trigger = min(max(raw, 0.0), 1.0) if raw is not None else float(self._trig_on)
-        teleop, pedals = (None, None) if mode == "autonomous" else self.d.teleop.fresh(self.cfg.teleop_timeout_s)
+        teleop, pedals = (None, None) if mode == "autonomous" else self.deps.teleop.fresh(self.cfg.teleop_timeout_s)
         if pedals is not None and pedals != self._pedals:
             self._pedals = pedals
             self.emit("pedal", left=pedals.left, right=pedals.right, skill=pedals.skill, axis=pedals.axis)
         pressed = pedals.pressed() if pedals else {}
         engaged = arbiter.engaged_hands(mode, self._trig_on, self.spec.copilot_hand, pressed)
-        targets = self.hands.update(engaged, pedals, self.spec.skill or "hold", self.spec.axis or "z+", trigger,
-                                    state, self._last_sent, step)  # fmt: skip
+        skill, axis = self.spec.skill or DEFAULT_SKILL, self.spec.axis or DEFAULT_AXIS
+        targets = self.hands.update(engaged, pedals, skill, axis, trigger, state, self._last_sent, step)
         return arbiter.compose(mode, self._last_sent, vla, teleop, targets), trigger
 
     def _log_images(self, state: RobotState, step: int, have: dict[str, np.ndarray]) -> None:
@@ -300,7 +303,7 @@ class ControlLoop:
         size = self.cfg.log_image_size
         reuse = {c: have[c] for c in self.cfg.log_cameras if c in have and have[c].shape[0] == size}
         missing = [c for c in self.cfg.log_cameras if c not in reuse]
-        pending = self.d.backend.render_async(missing, size, size) if missing else None
+        pending = self.deps.backend.render_async(missing, size, size) if missing else None
         self._log_queue.append((step, state.time, reuse, pending))
         self._flush_images(wait=self.scheduler is not None and self.scheduler.lockstep)
 
@@ -312,7 +315,7 @@ class ControlLoop:
             if pending is not None:
                 frames = {**frames, **pending.result()}
             for cam in self.cfg.log_cameras:
-                self.d.sink.image(step, cam, frames[cam], t)
+                self.deps.sink.image(step, cam, frames[cam], t)
             self._frames = dict(frames)
 
     def _record(self, state: RobotState, sent: np.ndarray, vla: np.ndarray | None, composed: arbiter.Composed,
@@ -327,11 +330,11 @@ class ControlLoop:
 
     def _log_tick(self, state: RobotState, sent: np.ndarray, vla: np.ndarray | None, composed: arbiter.Composed,
                   trigger: float, flag: str) -> None:  # fmt: skip
-        self.d.sink.frame(self._record(state, sent, vla, composed, trigger, flag))
-        if self.d.feedback is not None:
-            self.d.feedback.publish(Feedback(
+        self.deps.sink.frame(self._record(state, sent, vla, composed, trigger, flag))
+        if self.deps.feedback is not None:
+            self.deps.feedback.publish(Feedback(
                 self.step, state.time, state.qpos, state.force, state.tactile, composed.hand_sources,
-                self.d.teleop.seq, self.d.estop.is_set(), self._frames,
+                self.deps.teleop.seq, self.deps.estop.is_set(), self._frames,
             ))  # fmt: skip
 
     def snapshot(self) -> dict[str, Any]:

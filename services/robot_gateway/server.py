@@ -11,7 +11,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from services.robot_gateway.backends import make_backend
+from services.robot_gateway.backends import BackendOptions, make_backend
 from services.robot_gateway.config import EpisodeSpec, GatewayConfig
 from services.robot_gateway.core import GatewayCore
 
@@ -35,11 +35,19 @@ class Gateway:
                 log.warning("close: %s", exc)
 
 
-def build_gateway(cfg: GatewayConfig, *, vla: bool = True, copilot: bool = True, log_to_redis: bool = True) -> Gateway:
-    """Build the backend, the server clients and the episode-log sink from ``cfg``; connect the backend."""
+def build_gateway(
+    cfg: GatewayConfig,
+    options: BackendOptions | None = None,
+    *,
+    vla: bool = True,
+    copilot: bool = True,
+    log_to_redis: bool = True,
+) -> Gateway:
+    """Build the backend (with ``options``, default its env and defaults), the server clients and the episode-log
+    sink from ``cfg``; connect the backend."""
     from services.robot_gateway.clients import copilot_opener, vla_infer_factory
 
-    backend = make_backend(cfg.backend, **cfg.backend_kwargs())
+    backend = make_backend(cfg.backend, options, control_hz=cfg.control_hz)
     closers: list[Callable[[], None]] = []
     make_infer = open_copilot = copilot_hz = None
     if vla and cfg.vla_target:
@@ -63,7 +71,14 @@ def build_gateway(cfg: GatewayConfig, *, vla: bool = True, copilot: bool = True,
     return Gateway(core, closers)
 
 
-def serve(cfg: GatewayConfig, host: str, port: int, grpc_port: int, grace_s: float = 5.0) -> None:
+def serve(
+    cfg: GatewayConfig,
+    host: str,
+    port: int,
+    grpc_port: int,
+    grace_s: float = 5.0,
+    options: BackendOptions | None = None,
+) -> None:
     """Serve REST on ``port`` and Teleop gRPC on ``grpc_port`` until SIGINT/SIGTERM, then stop cleanly."""
     import uvicorn
 
@@ -75,11 +90,11 @@ def serve(cfg: GatewayConfig, host: str, port: int, grpc_port: int, grace_s: flo
     # uvicorn restores the previous handlers and re-raises the signal it caught: make that a clean exit
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, _exit_cleanly)
-    gw = grpc_server = None
+    gw = teleop = None
     try:
-        gw = build_gateway(cfg)
-        grpc_server, bound = start_grpc(gw.core, grpc_port, host)
-        log.info("robot gateway %s: REST :%d, gRPC :%d, backend %s", cfg.robot_id, port, bound, cfg.backend)
+        gw = build_gateway(cfg, options)
+        teleop = start_grpc(gw.core, grpc_port, host, grace_s=grace_s)  # no token: Teleop is open, as REST is
+        log.info("robot gateway %s: REST :%d, gRPC :%d, backend %s", cfg.robot_id, port, teleop.port, cfg.backend)
         uvicorn.run(create_app(gw.core), host=host, port=port, log_level="warning", access_log=False)
     except SystemExit:
         pass
@@ -88,12 +103,12 @@ def serve(cfg: GatewayConfig, host: str, port: int, grpc_port: int, grace_s: flo
         watchdog = threading.Timer(grace_s + 15.0, _force_exit)  # a stuck shutdown must not outlive its owner
         watchdog.daemon = True
         watchdog.start()
-        if grpc_server is not None:
-            _not_serving(grpc_server)
+        if teleop is not None:
+            teleop.set_serving(False)
         if gw is not None:
             gw.close()
-        if grpc_server is not None:
-            grpc_server.stop(grace_s).wait(grace_s + 1)
+        if teleop is not None:
+            teleop.stop(grace_s)
         log.info("robot gateway stopped at %s", time.strftime("%H:%M:%S"))
 
 
@@ -104,11 +119,3 @@ def _exit_cleanly(signum: int, frame: object) -> None:
 def _force_exit() -> None:
     log.error("shutdown took too long; exiting now")
     os._exit(2)
-
-
-def _not_serving(server: object) -> None:
-    from grpc_health.v1 import health_pb2
-
-    hs = server.health  # type: ignore[attr-defined]
-    for name in ("", "dexmode.v1.RobotGatewayService"):
-        hs.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)

@@ -1,32 +1,18 @@
 """The operator's side of the loop: the newest teleop targets and pedals, and feedback fan-out.
 
 The gRPC Teleop adapter writes into :class:`TeleopInbox` and reads :class:`FeedbackHub`; the
-loop reads the inbox each tick and publishes each tick to the hub. Both are thread-safe.
+loop reads the inbox each tick and publishes each tick to the hub. Both are thread-safe. The values they
+hold (:class:`~services.common.teleop.TeleopTargets`, ``Pedals``, ``Feedback``) are the common teleop contract.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.common import embodiment as emb
-from services.robot_gateway.arbiter import TeleopTargets
-
-
-@dataclass(frozen=True)
-class Pedals:
-    """Pedal state: a pressed side hands that hand's fingers to the copilot."""
-
-    left: bool = False
-    right: bool = False
-    skill: str = "hold"
-    axis: str = "z+"
-
-    def pressed(self) -> dict[str, bool]:
-        return {"left": self.left, "right": self.right}
+from services.common.teleop import Feedback, Pedals, TeleopTargets
 
 
 class TeleopInbox:
@@ -63,26 +49,6 @@ class TeleopInbox:
     def clear(self) -> None:
         with self._lock:
             self._targets, self._pedals, self._stamp = TeleopTargets(), Pedals(), -1e18
-
-
-@dataclass(frozen=True)
-class Feedback:
-    """What the operator sees after a tick."""
-
-    step: int
-    timestamp: float
-    state: np.ndarray
-    force: np.ndarray
-    tactile: np.ndarray
-    hand_sources: tuple[str, str]
-    acked_seq: int
-    estop: bool
-    images: dict[str, np.ndarray] = field(default_factory=dict)
-
-    def contacts(self, threshold_n: float = 0.5) -> list[bool]:
-        """``[10]`` fingertip in contact (force norm above ``threshold_n``), left thumb..right pinky."""
-        f = np.asarray(self.tactile).reshape(len(emb.FINGERTIPS), len(emb.WRENCH_AXES))[:, :3]
-        return [bool(x) for x in np.linalg.norm(f, axis=1) > threshold_n]
 
 
 class FeedbackHub:

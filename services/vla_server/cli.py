@@ -113,7 +113,8 @@ def ping(
     """One real Infer with a synthetic observation; prints shape, round trip and server time."""
     import grpc
 
-    from services.common.clients.vla import VlaClient, synthetic_observation
+    from services.common.clients.vla import VlaClient
+    from services.common.vla_values import synthetic_observation
 
     obs = synthetic_observation(seed)
     with VlaClient(target, timeout=timeout, image_encoding="jpeg" if jpeg else "raw") as client:

@@ -34,9 +34,9 @@ import torch
 from prometheus_client import Counter, Gauge, Histogram
 
 from services.common import embodiment as emb
-from services.common.clients.vla import VlaMetadata, synthetic_observation
 from services.common.errors import UnavailableError, ValidationError
 from services.common.types import ActionChunk, Observation
+from services.common.vla_values import VlaMetadata, synthetic_observation
 from services.vla_server.batching import DynamicBatcher, Pending
 from services.vla_server.normalize import NormStats
 from services.vla_server.rtc import ChunkPrefix, batch_prefixes
@@ -113,7 +113,7 @@ class VlaEngine:
     """Validates, queues, batches and samples MoDE-VLA action chunks on one device.
 
     Args:
-        model: a ``ModeVLA`` (``sample_actions(inputs, noise, num_steps, return_aux)``).
+        model: a ``ModeVLA`` (``sample_actions_with_counts(inputs, noise, num_steps)``).
         tokenizer: from ``make_tokenizer(model.config)``.
         device: where the model lives.
         config: batching and validation settings.
@@ -379,12 +379,11 @@ class VlaEngine:
                 tails, weights = batch_prefixes(prefixes, self.horizon, self.norm)
                 rtc = {"prefix": torch.from_numpy(tails).to(self.device), "prefix_weight": torch.from_numpy(weights)}
                 rtc["prefix_weight"] = rtc["prefix_weight"].to(self.device)
-            out = self.model.sample_actions(inputs, noise=noise, num_steps=num_steps, return_aux=True, **rtc)
-            actions, counts = out if isinstance(out, tuple) else (out, None)
+            actions, counts = self.model.sample_actions_with_counts(inputs, noise=noise, num_steps=num_steps, **rtc)
             actions_np = actions.detach().float().cpu().numpy()
             if self.norm is not None:
                 actions_np = self.norm.unnormalize("actions", actions_np)
-            counts_np = np.zeros((len(obs), 0), np.float32) if counts is None else counts.detach().float().cpu().numpy()
+            counts_np = counts.detach().float().cpu().numpy()
         return actions_np, counts_np
 
     def _normalize(self, name: str, x: torch.Tensor) -> torch.Tensor:

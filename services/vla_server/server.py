@@ -18,7 +18,7 @@ from typing import Any, TypeVar
 from services.common.grpc_server import GrpcServer, ServerOptions
 from services.common.proto_gen.dexmode.v1 import vla_pb2_grpc
 from services.vla_server.engine import EngineConfig, VlaEngine
-from services.vla_server.openpi_ws import OpenpiServer, get_keymap
+from services.vla_server.openpi import OpenpiServer, get_keymap
 from services.vla_server.servicer import DEFAULT_MAX_REQUEST_BYTES, VlaServicer
 
 log = logging.getLogger(__name__)
@@ -39,7 +39,7 @@ class VlaServerConfig:
         port: gRPC port (0 = free port).
         metrics_port: Prometheus HTTP port, None = off.
         openpi_port: openpi websocket port, None = off.
-        openpi_keymap: a name in ``openpi_ws.KEYMAPS`` or a JSON file.
+        openpi_keymap: a name in ``openpi.KEYMAPS`` or a JSON file.
         token: auth token for gRPC (``Bearer``) and openpi (``Api-Key``); None = no auth.
         max_request_bytes: larger Infer requests are INVALID_ARGUMENT.
     """

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Final, Literal
+from typing import Final
+
+from services.common.names import check_name, lookup
+from services.common.skills import SKILL_NAMES
 
 
 @dataclass(frozen=True)
@@ -92,7 +95,8 @@ class InHandConfig:
 
     Attributes:
         obj: object name (``pingpong``, ``tennis``, ``apple``).
-        task: ``rotate`` (about ``axis``) or ``hold``.
+        task: the skill trained here, one of ``services.common.skills.SKILL_NAMES`` (``rotate`` about ``axis``,
+            ``hold``); another name is refused with the closest ones.
         axis: target axis name, ``z+`` = counter-clockwise seen from above.
         num_envs: batch size.
         num_threads: worker threads stepping the batch (GIL released in ``mj_step``).
@@ -108,7 +112,7 @@ class InHandConfig:
     """
 
     obj: str = "tennis"
-    task: Literal["rotate", "hold"] = "rotate"
+    task: str = "rotate"
     axis: str = "z+"
     num_envs: int = 64
     num_threads: int = 2
@@ -123,6 +127,9 @@ class InHandConfig:
     rewards: RewardScales = field(default_factory=RewardScales)
     perturb: PerturbConfig = field(default_factory=PerturbConfig)
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_name(self.task, SKILL_NAMES, "task")
 
     @property
     def substeps(self) -> int:
@@ -147,12 +154,5 @@ PRESETS: Final[dict[str, InHandConfig]] = {
 
 
 def get_config(name: str) -> InHandConfig:
-    """A preset by name; a typo gets the closest names in the error."""
-    try:
-        return PRESETS[name]
-    except KeyError:
-        import difflib
-
-        raise KeyError(
-            f"unknown in-hand preset {name!r}; did you mean {difflib.get_close_matches(name, PRESETS)}?"
-        ) from None
+    """A preset by name; a typo gets the closest names in the error (``UnknownNameError``, a ``KeyError``)."""
+    return lookup(PRESETS, name, "in-hand preset")

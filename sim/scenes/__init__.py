@@ -13,6 +13,7 @@ from typing import Final
 import mujoco
 import numpy as np
 
+from services.common.names import lookup
 from sim.objects import get_object
 from sim.scenes import inhand
 from sim.scenes.tabletop import reset_tabletop, tabletop_xml
@@ -58,10 +59,9 @@ SCENES: Final[dict[str, SceneSpec]] = {
 
 
 def get_scene(name: str) -> SceneSpec:
-    """A scene by name; a typo gets the closest names in the error."""
-    try:
-        return SCENES[name]
-    except KeyError:
-        import difflib
+    """A scene by name.
 
-        raise KeyError(f"unknown scene {name!r}; did you mean {difflib.get_close_matches(name, SCENES)}?") from None
+    Raises:
+        UnknownNameError: no scene has that name (a ``KeyError``); the message offers the closest.
+    """
+    return lookup(SCENES, name, "scene")

@@ -1,4 +1,7 @@
+import pytest
+
 from services.common import embodiment as emb
+from services.common.names import UnknownNameError
 
 
 def test_dims_and_slices_follow_design():
@@ -31,9 +34,5 @@ def test_tactile_layout():
 
 def test_joint_index_suggests_closest():
     assert emb.joint_index("left_elbow") == 3
-    try:
+    with pytest.raises(UnknownNameError, match="did you mean 'left_elbow'"):
         emb.joint_index("left_elbw")
-    except KeyError as exc:
-        assert "left_elbow" in str(exc)
-    else:
-        raise AssertionError("expected KeyError")

@@ -33,7 +33,7 @@ def test_shipped_checkpoint_loads_with_config_and_eval(skill: str) -> None:
 
 def test_student_turns_the_tennis_ball_half_a_turn_in_10s() -> None:
     """Deterministic: nominal tennis ball, fixed seed, the student's mean action, 10 s at 20 Hz."""
-    from services.copilot_server.envs import sim_config
+    from services.copilot_server.training.envs import sim_config
     from sim.envs.config import NO_RANDOMIZATION
     from sim.envs.inhand import InHandVecEnv
 

@@ -113,6 +113,13 @@ def test_unknown_skill_or_axis(ckpt_root: Path, skill: str, axis: str, field: st
     assert err.value.field == field
 
 
+def test_a_misspelt_skill_gets_the_closest_served_names(ckpt_root: Path) -> None:
+    engine = CopilotEngine.from_checkpoints(ckpt_root)
+    with pytest.raises(ValidationError, match="did you mean 'rotate'") as err:
+        engine.act(hand_obs(1, skill="rotat"))
+    assert err.value.field == "skill" and isinstance(err.value, KeyError)
+
+
 def test_stream_keeps_its_side(ckpt_root: Path) -> None:
     engine = CopilotEngine.from_checkpoints(ckpt_root)
     stream = engine.open_stream()

@@ -66,6 +66,20 @@ def test_list_skills(client: CopilotClient) -> None:
     assert skills["rotate"].action_scale == pytest.approx(0.05)
 
 
+def test_cli_skills_with_a_target_lists_what_that_server_serves(server: LoopbackServer, monkeypatch) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    from services.copilot_server.cli import ping_app
+
+    monkeypatch.delenv("DEXMODE_COPILOT_TOKEN", raising=False)
+    res = CliRunner().invoke(ping_app, ["skills", "--target", server.target, "--json"])
+    assert res.exit_code == 0, res.output
+    rows = {r["name"]: r for r in json.loads(res.output)}
+    assert set(rows) == {"rotate", "hold"} and rows["rotate"]["checkpoint_id"] == "rotate-test0"
+
+
 def test_health_serving(server: LoopbackServer) -> None:
     with grpc.insecure_channel(server.target) as ch:
         resp = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(service="dexmode.v1.CopilotService"))

@@ -100,3 +100,10 @@ def gateway(port: int, grpc_port: int, driver: str, vla: str, copilot: str, redi
            "--port", str(port), "--grpc-port", str(grpc_port), "--host", "127.0.0.1",
            "--vla-target", vla, "--copilot-target", copilot, "--redis-url", redis_url]  # fmt: skip
     return Proc("gateway", cmd, log_dir)
+
+
+def null_gateway(port: int, grpc_port: int, redis_url: str, log_dir: Path) -> Proc:
+    """A gateway over the null backend (no sim, no servers): REST on ``port``, Teleop gRPC on ``grpc_port``."""
+    cmd = [*DEXMODE, "serve", "robot", "--backend", "null", "--port", str(port), "--grpc-port", str(grpc_port),
+           "--host", "127.0.0.1", "--vla-target", "", "--copilot-target", "", "--redis-url", redis_url]  # fmt: skip
+    return Proc("gateway", cmd, log_dir)

@@ -56,7 +56,7 @@ def test_estop_refuses_new_episodes_until_reset(client: TestClient) -> None:
 @pytest.mark.parametrize(
     ("body", "status", "needle"),
     [
-        ({"task": "tabletop_pik"}, 422, "did you mean ['tabletop_pick'"),
+        ({"task": "tabletop_pik"}, 422, "did you mean 'tabletop_pick'"),
         ({"task": "tabletop_pick", "mode": "dance"}, 422, "mode"),
         ({"task": "tabletop_pick", "max_steps": 0}, 422, "max_steps"),
         ({"task": "tabletop_pick", "seed": -1}, 422, "seed"),

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from services.common import embodiment as emb
+from services.common.teleop import TeleopTargets
 from services.robot_gateway import arbiter
-from services.robot_gateway.arbiter import TeleopTargets
 
 HOLD = np.zeros(emb.STATE_DIM, dtype=np.float32)
 VLA = np.full(emb.ACTION_DIM, 0.3, dtype=np.float32)
@@ -51,9 +51,9 @@ def test_trigger_threshold_and_latch() -> None:
 
 
 def test_task_success_is_judged_from_named_metrics() -> None:
-    from services.robot_gateway.config import task_spec
+    from services.common.tasks import task_info
 
-    pick, rot, idle = task_spec("tabletop_pick"), task_spec("inhand_rotate"), task_spec("idle")
+    pick, rot, idle = task_info("tabletop_pick"), task_info("inhand_rotate"), task_info("idle")
     assert pick.judge({"max_object_lift_m": 0.06}) is True and pick.judge({"max_object_lift_m": 0.01}) is False
     assert pick.judge({}) is None and idle.judge({"max_object_lift_m": 1.0}) is None
     assert rot.judge({"rotation_rad": -6.5, "dropped": 0.0}) is True

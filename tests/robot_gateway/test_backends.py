@@ -8,26 +8,28 @@ import numpy as np
 import pytest
 
 from services.common import embodiment as emb
-from services.common.errors import NotFoundError, UnavailableError
-from services.robot_gateway.backends import backend_names, make_backend
+from services.common.errors import UnavailableError
+from services.common.names import UnknownNameError
+from services.robot_gateway.backends import backend_names, backend_options, make_backend
 from services.robot_gateway.backends.hardware import HardwareBackend
 
-OPTIONS = {
+CONTRACT_FLAGS = {
     "null": {"clock": "lockstep"},
     "mujoco": {"scene": "tabletop", "clock": "lockstep"},
     "hardware": {"spawn": "null"},  # the reference driver in its own process
 }
+"""Flags each backend runs the contract with (a backend not listed runs with its defaults)."""
 
 
 def test_registry_knows_every_backend_and_suggests_on_typo() -> None:
     assert set(backend_names()) >= {"null", "mujoco", "hardware"}
-    with pytest.raises(NotFoundError, match="did you mean"):
+    with pytest.raises(UnknownNameError, match="did you mean"):
         make_backend("mujuco")
 
 
-@pytest.mark.parametrize("name", sorted(OPTIONS))
+@pytest.mark.parametrize("name", backend_names())
 def test_backend_contract(name: str) -> None:
-    with make_backend(name, **OPTIONS[name]) as b:
+    with make_backend(name, backend_options(name, **CONTRACT_FLAGS.get(name, {}))) as b:
         lim = b.limits()
         st = b.reset(seed=3)
         assert st.qpos.shape == (emb.STATE_DIM,) and st.force.shape == (emb.FORCE_DIM,)

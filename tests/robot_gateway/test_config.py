@@ -2,26 +2,47 @@
 
 from __future__ import annotations
 
+import pydantic
 import pytest
 
 from services.common.errors import ValidationError
-from services.robot_gateway.config import EpisodeSpec, GatewayConfig, task_spec
+from services.common.tasks import task_info
+from services.robot_gateway.backends import backend_options
+from services.robot_gateway.backends.options import HardwareOptions, MujocoOptions
+from services.robot_gateway.config import EpisodeSpec, GatewayConfig
 
 
-def test_env_then_overrides() -> None:
-    env = {"DEXMODE_ROBOT_CONTROL_HZ": "25", "DEXMODE_ROBOT_LOG_CAMERAS": "head_left, wrist_right",
-           "DEXMODE_ROBOT_BACKEND": "null", "DEXMODE_ROBOT_LOCKSTEP_LATENCY_TICKS": "4"}  # fmt: skip
-    cfg = GatewayConfig.from_env(env, backend="hardware", scene=None)
+def test_flags_then_env_then_dotenv_then_defaults(monkeypatch, tmp_path) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / ".env").write_text("DEXMODE_ROBOT_ROBOT_ID=from-dotenv\nDEXMODE_ROBOT_COPILOT_HZ=10\n")
+    for k, v in {"DEXMODE_ROBOT_CONTROL_HZ": "25", "DEXMODE_ROBOT_LOG_CAMERAS": "head_left, wrist_right",
+                 "DEXMODE_ROBOT_BACKEND": "null", "DEXMODE_ROBOT_LOCKSTEP_LATENCY_TICKS": "4",
+                 "DEXMODE_ROBOT_COPILOT_HZ": "30"}.items():  # fmt: skip
+        monkeypatch.setenv(k, v)
+    cfg = GatewayConfig.load(backend="hardware", robot_id=None)
     assert cfg.control_hz == 25.0 and cfg.log_cameras == ("head_left", "wrist_right")
-    assert cfg.backend == "hardware" and cfg.scene == "tabletop" and cfg.lockstep_latency_ticks == 4
+    assert cfg.backend == "hardware" and cfg.lockstep_latency_ticks == 4
+    assert cfg.robot_id == "from-dotenv" and cfg.copilot_hz == 30.0  # the environment wins over .env
+    monkeypatch.setenv("DEXMODE_ROBOT_CONTROL_HZ", "fast")
     with pytest.raises(ValidationError, match="DEXMODE_ROBOT_CONTROL_HZ"):
-        GatewayConfig.from_env({"DEXMODE_ROBOT_CONTROL_HZ": "fast"})
+        GatewayConfig.load()
+    with pytest.raises(pydantic.ValidationError):
+        cfg.control_hz = 1.0  # frozen
 
 
-def test_backend_kwargs_per_backend() -> None:
-    assert GatewayConfig(backend="mujoco", clock="lockstep").backend_kwargs()["clock"] == "lockstep"
-    hw = GatewayConfig(backend="hardware", driver_address="tcp:10.0.0.2:7000").backend_kwargs()
-    assert hw["address"] == "tcp:10.0.0.2:7000" and hw["spawn"] is None
+def test_each_backend_reads_its_own_options(monkeypatch) -> None:
+    monkeypatch.setenv("DEXMODE_ROBOT_MUJOCO_CLOCK", "lockstep")
+    monkeypatch.setenv("DEXMODE_ROBOT_HARDWARE_ADDRESS", "tcp:10.0.0.2:7000")
+    mj = backend_options("mujoco", scene=None, address="ignored: mujoco has no address")
+    assert isinstance(mj, MujocoOptions) and mj.clock == "lockstep" and mj.scene == "tabletop"
+    assert backend_options("mujoco", clock="realtime").clock == "realtime"  # a flag wins over the env
+    hw = backend_options("hardware", spawn=None)
+    assert isinstance(hw, HardwareOptions) and hw.address == "tcp:10.0.0.2:7000" and hw.spawn is None
+    monkeypatch.setenv("DEXMODE_ROBOT_NULL_CLOCK", "sometimes")
+    with pytest.raises(ValidationError, match="DEXMODE_ROBOT_NULL_CLOCK"):
+        backend_options("null")
+    with pytest.raises(ValidationError, match="did you mean 'mujoco'"):
+        backend_options("mujuco")
 
 
 def test_episode_takes_the_task_defaults_and_validates() -> None:
@@ -35,4 +56,4 @@ def test_episode_takes_the_task_defaults_and_validates() -> None:
     with pytest.raises(ValidationError, match="instruction"):
         EpisodeSpec("tabletop_pick", "  ")
     with pytest.raises(ValidationError, match="did you mean"):
-        task_spec("tabletop_pik")
+        task_info("tabletop_pik")

@@ -11,12 +11,13 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 
 from services.common import embodiment as emb
+from services.common.clients.robot import RobotGatewayClient
 from services.common.episode_log.reader import EpisodeReader
+from services.common.errors import ConflictError, ValidationError
 from services.common.net import free_port
 
 from . import procs
@@ -84,7 +85,7 @@ class System:
         self.driver = procs.reference_driver(self.driver_addr, self.record, tmp, robot="mujoco")
         self.gw = procs.gateway(self.port, self.grpc_port, self.driver_addr, f"127.0.0.1:{self.vla_port}",
                                 f"127.0.0.1:{self.cop_port}", redis_url, tmp)  # fmt: skip
-        self.http = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=10)
+        self.client = RobotGatewayClient(f"http://127.0.0.1:{self.port}", f"127.0.0.1:{self.grpc_port}", timeout=10)
 
     def start(self) -> None:
         for p in (self.vla, self.copilot, self.driver):
@@ -105,7 +106,7 @@ class System:
         self.skill = "hold" if "hold" in names else names[0]  # the shipped skills; hold is the task's default
 
     def stop(self) -> None:
-        self.http.close()
+        self.client.close()
         for p in (self.gw, self.driver, self.copilot, self.vla):
             p.stop()
 
@@ -115,17 +116,13 @@ class System:
         return np.fromfile(self.record, dtype="<f4").reshape(-1, emb.STATE_DIM)
 
     def episode(self, **body) -> str:
-        r = self.http.post("/v1/episodes", json={"max_steps": 100_000, "instruction": "pick up the cube", **body})
-        assert r.status_code == 201, r.text
-        return r.json()["id"]
+        return self.client.create_episode({"max_steps": 100_000, "instruction": "pick up the cube", **body})["id"]
 
     def step(self, eid: str) -> int:
-        return self.http.get(f"/v1/episodes/{eid}").json()["step"]
+        return self.client.get_episode(eid)["step"]
 
     def stop_episode(self, eid: str) -> dict:
-        r = self.http.post(f"/v1/episodes/{eid}/stop")
-        assert r.status_code == 200, r.text
-        return r.json()
+        return self.client.stop_episode(eid)
 
 
 @pytest.fixture(scope="module")
@@ -170,7 +167,7 @@ def test_kill9_vla_holds_within_one_tick_and_resumes_after_restart(system: Syste
     time.sleep(1.0)
     system.vla.start()
     procs.wait_grpc_serving(f"127.0.0.1:{system.vla_port}", system.vla)
-    wait_until(lambda: system.http.get(f"/v1/episodes/{eid}").json()["metrics"]["events"].get("vla_restored"), 40)
+    wait_until(lambda: system.client.get_episode(eid)["metrics"]["events"].get("vla_restored"), 40)
     time.sleep(0.5)
     system.stop_episode(eid)
     frames, events = read(system, eid)
@@ -188,7 +185,7 @@ def test_trigger_engages_copilot_for_the_configured_hand(system: System) -> None
         pytest.skip(f"copilot server did not start:\n{system.copilot.tail(800)}")
     before = len(system.received())
     eid = system.episode(task="tabletop_pick", policy={"skill": system.skill})
-    wait_until(lambda: system.http.get(f"/v1/episodes/{eid}").json()["metrics"]["copilot_ticks"] > 40, timeout=40)
+    wait_until(lambda: system.client.get_episode(eid)["metrics"]["copilot_ticks"] > 40, timeout=40)
     system.stop_episode(eid)
     frames, events = read(system, eid)
     engage = next(e for e in events if e.kind == "copilot_engage")
@@ -206,12 +203,12 @@ def test_kill9_copilot_while_engaged_holds_the_hand_and_resumes(system: System) 
     if not system.copilot_ok:
         pytest.skip("copilot server did not start")
     eid = system.episode(task="tabletop_pick", policy={"skill": system.skill})
-    wait_until(lambda: system.http.get(f"/v1/episodes/{eid}").json()["metrics"]["copilot_ticks"] > 20, timeout=40)
+    wait_until(lambda: system.client.get_episode(eid)["metrics"]["copilot_ticks"] > 20, timeout=40)
     system.copilot.kill9()
     time.sleep(0.5)
     system.copilot.start()
     procs.wait_grpc_serving(f"127.0.0.1:{system.cop_port}", system.copilot)
-    wait_until(lambda: system.http.get(f"/v1/episodes/{eid}").json()["metrics"]["events"].get("copilot_up", 0) >= 2, 40)
+    wait_until(lambda: system.client.get_episode(eid)["metrics"]["events"].get("copilot_up", 0) >= 2, 40)
     time.sleep(0.3)
     system.stop_episode(eid)
     frames, events = read(system, eid)
@@ -225,12 +222,14 @@ def test_kill9_copilot_while_engaged_holds_the_hand_and_resumes(system: System) 
 def test_estop_holds_and_refuses_until_reset_and_rest_errors(system: System) -> None:
     eid = system.episode(task="idle")
     wait_until(lambda: system.step(eid) >= 20, timeout=30)
-    assert system.http.post("/v1/episodes", json={"task": "idle", "instruction": "x"}).status_code == 409
-    assert system.http.post("/v1/episodes", json={"task": "nope", "instruction": "x"}).status_code == 422
-    system.http.post("/v1/estop", json={"reason": "test"})
+    with pytest.raises(ConflictError):
+        system.client.create_episode({"task": "idle", "instruction": "x"})
+    with pytest.raises(ValidationError):
+        system.client.create_episode({"task": "nope", "instruction": "x"})
+    system.client.estop("test")
     s0 = system.step(eid)
     wait_until(lambda: system.step(eid) >= s0 + 25, timeout=30)
-    system.http.post("/v1/estop/reset")
+    system.client.reset_estop()
     s1 = system.step(eid)
     wait_until(lambda: system.step(eid) >= s1 + 25, timeout=30)
     system.stop_episode(eid)
@@ -238,6 +237,7 @@ def test_estop_holds_and_refuses_until_reset_and_rest_errors(system: System) -> 
     stop_at = next(e.step for e in events if e.kind == "estop")
     reset_at = next(e.step for e in events if e.kind == "estop_reset")
     held = [f for f in frames if stop_at < f.step < reset_at]
-    assert held and all(f.hand_source == ("hold", "hold") for f in held)
+    moved = [(f.step, f.hand_source) for f in held if f.hand_source != ("hold", "hold")]
+    assert held and not moved, f"e-stop at {stop_at}, reset at {reset_at}: {moved[:5]}"
     assert all(np.array_equal(f.action[:63], held[0].action[:63]) for f in held)
     assert frames[-1].hand_source == ("vla", "vla")

@@ -107,13 +107,13 @@ def test_trigger_engages_copilot_for_the_configured_hand_and_copilot_outage_hold
 def test_estop_holds_until_reset(policy: ScriptedPolicy) -> None:
     loop, backend, sink = run_loop(spec(max_steps=100_000), policy)
     wait_until(lambda: loop.step > 10)
-    loop.d.estop.set()
+    loop.deps.estop.set()
     s0 = loop.step + 1
     wait_until(lambda: loop.step > s0 + 10)
     held = [f for f in list(sink.frames) if f.step >= s0]
     assert all(f.hand_sources == ("hold", "hold") for f in held)
     assert all(np.array_equal(f.command[:63], held[0].command[:63]) for f in held)
-    loop.d.estop.clear()
+    loop.deps.estop.clear()
     wait_until(lambda: sink.frames[-1].hand_sources == ("vla", "vla"), timeout=5)
     loop.stop()
     assert loop.join(5)

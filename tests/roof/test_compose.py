@@ -82,3 +82,21 @@ def test_every_built_service_has_its_dockerfile():
             assert "HEALTHCHECK" in text and "dexmode" in text, name
     assert "cuda" in (COMPOSE_FILE.parent / "docker/vla_server.Dockerfile").read_text().lower()
     assert "torch" not in (COMPOSE_FILE.parent / "docker/robot_gateway.Dockerfile").read_text()
+
+
+def test_env_file_list_environment_and_dotenv_interpolation(tmp_path):
+    (tmp_path / ".env").write_text("PRESET=from_dotenv\nPORT=7000\n")
+    (tmp_path / "svc.env").write_text("A=from_file\nB=from_file\n")
+    (tmp_path / "docker-compose.yml").write_text(
+        "services:\n"
+        "  web:\n"
+        "    command: [serve, '--preset', '${PRESET:-tiny}', '--port', '${PORT}']\n"
+        "    env_file: [svc.env, {path: missing.env, required: false}]\n"
+        "    environment: ['B=from_list', 'C=${PRESET}', 'FROM_SHELL', 'UNSET_IN_SHELL']\n"
+    )
+    spec = load_compose(tmp_path / "docker-compose.yml", env={"PORT": "8000", "FROM_SHELL": "shell"})["web"]
+    assert spec.command == ("serve", "--preset", "from_dotenv", "--port", "8000")  # the shell wins over .env
+    assert dict(spec.environment) == {"A": "from_file", "B": "from_list", "C": "from_dotenv", "FROM_SHELL": "shell"}
+    (tmp_path / "docker-compose.yml").write_text("services:\n  web:\n    command: [x]\n    env_file: nope.env\n")
+    with pytest.raises(ValueError, match="nope.env not found"):
+        load_compose(tmp_path / "docker-compose.yml", env={})

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from services.common.names import UnknownNameError
+from services.common.skills import SKILL_NAMES, skill_spec
 from sim.envs.config import NO_RANDOMIZATION, InHandConfig, RewardScales, get_config
 from sim.envs.inhand import PRIV_DIM, TERMS, InHandVecEnv, obs_dim
 
@@ -127,6 +129,20 @@ def test_hold_preset_applies_wrenches() -> None:
     assert np.abs(e.wrench).sum() > 0
     assert cfg.rewards.still > 0 and cfg.rewards.rot == 0
     e.close()
+
+
+@pytest.mark.parametrize("skill", SKILL_NAMES)
+def test_every_registered_skill_has_its_sim_presets(skill: str) -> None:
+    for preset in skill_spec(skill).sim_presets:
+        cfg = get_config(preset)
+        assert cfg.task == skill and cfg.replace(num_envs=2).task == skill
+
+
+def test_a_task_or_preset_outside_the_registries_is_refused_with_the_closest_names() -> None:
+    with pytest.raises(UnknownNameError, match="did you mean 'rotate'"):
+        InHandConfig(task="rotat")
+    with pytest.raises(KeyError, match="did you mean 'rotate_z-'"):  # UnknownNameError is a KeyError
+        get_config("rotate_z")
 
 
 def test_rsl_rl_vecenv_contract() -> None:

@@ -9,8 +9,9 @@ import pytest
 import torch
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from services.common.clients.vla import VlaClient, synthetic_observation
+from services.common.clients.vla import VlaClient
 from services.common.types import Observation
+from services.common.vla_values import synthetic_observation
 from services.vla_server.engine import EngineConfig, VlaEngine
 from services.vla_server.server import ServerThread, VlaServer, VlaServerConfig
 

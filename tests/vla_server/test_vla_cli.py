@@ -81,4 +81,4 @@ def test_serve_unknown_preset_fails_with_a_suggestion(monkeypatch) -> None:  # t
 
     monkeypatch.setenv("DEXMODE_LOG_FORMAT", "text")
     result = CliRunner().invoke(app, ["--preset", "tinyy", "--port", "0", "--host", "127.0.0.1"])
-    assert result.exit_code == 1 and "did you mean ['tiny']" in result.output
+    assert result.exit_code == 1 and "did you mean 'tiny'" in result.output

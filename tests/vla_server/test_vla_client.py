@@ -12,7 +12,8 @@ import grpc
 import numpy as np
 import pytest
 
-from services.common.clients.vla import AsyncVlaClient, RetryPolicy, VlaClient, normalize_target, synthetic_observation
+from services.common.clients.vla import AsyncVlaClient, RetryPolicy, VlaClient, normalize_target
+from services.common.vla_values import synthetic_observation
 from services.vla_server.engine import VlaEngine
 from services.vla_server.server import ServerThread, VlaServer, VlaServerConfig
 from tests.vla_server.conftest import make_engine, make_server

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from services.common import embodiment as emb
-from services.common.clients.vla import synthetic_observation
 from services.common.errors import UnavailableError, ValidationError
 from services.common.types import Observation
+from services.common.vla_values import synthetic_observation
 from services.vla_server.engine import EngineConfig, VlaEngine
 from tests.vla_server.conftest import make_engine
 

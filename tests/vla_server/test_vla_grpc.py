@@ -14,9 +14,10 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from services.common import embodiment as emb
-from services.common.clients.vla import VlaClient, make_request, synthetic_observation
+from services.common.clients.vla import VlaClient, make_request
 from services.common.codec import encode_image, encode_jpeg, encode_tensor
 from services.common.proto_gen.dexmode.v1 import tensor_pb2, vla_pb2
+from services.common.vla_values import synthetic_observation
 from services.vla_server.engine import VlaEngine
 from services.vla_server.server import ServerThread, VlaServer, VlaServerConfig
 from tests.vla_server.conftest import health_status, make_engine, make_server

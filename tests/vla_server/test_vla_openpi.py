@@ -18,10 +18,11 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from services.common import embodiment as emb
-from services.common.clients.vla import synthetic_observation
-from services.common.errors import DecodeError, NotFoundError, ValidationError
+from services.common.errors import DecodeError, ValidationError
+from services.common.names import UnknownNameError
+from services.common.vla_values import synthetic_observation
 from services.vla_server.engine import VlaEngine
-from services.vla_server.openpi_ws import KEYMAPS, OpenpiKeyMap, get_keymap, packb, unpackb
+from services.vla_server.openpi import KEYMAPS, OpenpiKeyMap, get_keymap, packb, unpackb
 from services.vla_server.server import ServerThread
 from tests.vla_server.conftest import make_engine, make_server
 
@@ -137,7 +138,7 @@ def test_keymaps_map_to_the_embodiment() -> None:
         strict.observation(flat)
     with pytest.raises(ValidationError, match="images/cam_high"):
         KEYMAPS["aloha"].observation({"state": ref.state, "prompt": "go"})
-    with pytest.raises(NotFoundError, match="aloha"):
+    with pytest.raises(UnknownNameError, match="did you mean 'aloha'"):
         get_keymap("alhoa")
 
 

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from services.common import embodiment as emb
-from services.common.clients.vla import VlaClient, synthetic_observation
+from services.common.clients.vla import VlaClient
 from services.common.errors import ValidationError
+from services.common.vla_values import synthetic_observation
 from services.vla_server.engine import VlaEngine
 from services.vla_server.rtc import ChunkPrefix, parse_prefix
 from services.vla_server.server import ServerThread

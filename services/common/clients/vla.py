@@ -6,6 +6,9 @@
 ``dns:///host:port`` resolves every replica behind one name and spreads calls round-robin;
 a call answered UNAVAILABLE is retried with exponential backoff inside its deadline. Other
 failures surface as ``grpc.RpcError`` with the server's status code and message.
+
+``VlaMetadata`` and ``synthetic_observation`` live in ``services.common.vla_values`` (the server uses
+them too) and are re-exported here.
 """
 
 from __future__ import annotations
@@ -15,8 +18,8 @@ import json
 import os
 import random
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import grpc
@@ -25,6 +28,21 @@ import numpy as np
 from services.common.codec import encode_tensor
 from services.common.proto_gen.dexmode.v1 import vla_pb2, vla_pb2_grpc
 from services.common.types import ActionChunk, Observation
+from services.common.vla_values import VlaMetadata, synthetic_observation
+
+__all__ = [
+    "DEFAULT_MAX_MESSAGE_BYTES",
+    "SERVICE",
+    "TOKEN_ENV",
+    "AsyncVlaClient",
+    "RetryPolicy",
+    "VlaClient",
+    "VlaMetadata",
+    "channel_options",
+    "make_request",
+    "normalize_target",
+    "synthetic_observation",
+]
 
 TOKEN_ENV = "DEXMODE_VLA_TOKEN"
 """Environment variable holding the bearer token, read by both the server and (by default) the client."""
@@ -62,57 +80,6 @@ class RetryPolicy:
     def backoff(self, attempt: int) -> float:
         """Seconds to wait before retry number ``attempt`` (1-based), with full jitter."""
         return random.uniform(0, min(self.max_backoff_s, self.initial_backoff_s * self.multiplier ** (attempt - 1)))
-
-
-@dataclass(frozen=True)
-class VlaMetadata:
-    """What a VLA server serves (``GetMetadata``)."""
-
-    action_names: tuple[str, ...]
-    state_names: tuple[str, ...]
-    horizon: int
-    cameras: tuple[str, ...]
-    image_height: int
-    image_width: int
-    checkpoint_id: str
-    preset: str
-    default_num_steps: int
-    max_prompt_tokens: int
-    control_hz: int
-    ablations: Mapping[str, bool] = field(default_factory=dict)
-
-    @classmethod
-    def from_proto(cls, msg: vla_pb2.GetMetadataResponse) -> VlaMetadata:
-        return cls(
-            action_names=tuple(msg.action_names),
-            state_names=tuple(msg.state_names),
-            horizon=int(msg.horizon),
-            cameras=tuple(msg.cameras),
-            image_height=int(msg.image_height),
-            image_width=int(msg.image_width),
-            checkpoint_id=msg.checkpoint_id,
-            preset=msg.preset,
-            default_num_steps=int(msg.default_num_steps),
-            max_prompt_tokens=int(msg.max_prompt_tokens),
-            control_hz=int(msg.control_hz),
-            ablations=dict(msg.ablations),
-        )
-
-    def to_proto(self) -> vla_pb2.GetMetadataResponse:
-        return vla_pb2.GetMetadataResponse(
-            action_names=list(self.action_names),
-            state_names=list(self.state_names),
-            horizon=self.horizon,
-            cameras=list(self.cameras),
-            image_height=self.image_height,
-            image_width=self.image_width,
-            checkpoint_id=self.checkpoint_id,
-            preset=self.preset,
-            ablations=dict(self.ablations),
-            default_num_steps=self.default_num_steps,
-            max_prompt_tokens=self.max_prompt_tokens,
-            control_hz=self.control_hz,
-        )
 
 
 def make_request(
@@ -296,31 +263,3 @@ class AsyncVlaClient(_Base):
 
     async def __aexit__(self, *exc: object) -> None:
         await self.close()
-
-
-def synthetic_observation(seed: int = 0, prompt: str = "pick up the cube", image_size: int = 224) -> Observation:
-    """A valid observation for pings, warm-up, tests and benchmarks.
-
-    Frames are camera-like (a random colour gradient plus sensor noise), so JPEG sizes and codec times
-    resemble real ones; joints and sensors are small random values. The same seed gives the same frames.
-    """
-
-    from services.common import embodiment as emb
-
-    rng = np.random.default_rng(seed)
-    ramp = np.linspace(0.0, 1.0, image_size, dtype=np.float32)
-
-    def frame() -> np.ndarray:
-        lo, hi = rng.uniform(0, 255, 3), rng.uniform(0, 255, 3)
-        mix = (ramp[:, None, None] + ramp[None, :, None]) / 2  # [S, S, 1] diagonal gradient
-        img = lo + (hi - lo) * mix + rng.normal(0, 6, (image_size, image_size, 3))
-        return np.clip(img, 0, 255).astype(np.uint8)
-
-    return Observation(
-        images={c: frame() for c in emb.VLA_CAMERAS},
-        prompt=prompt,
-        state=rng.uniform(-0.5, 0.5, emb.STATE_DIM).astype(np.float32),
-        force=rng.normal(0, 1, emb.FORCE_DIM).astype(np.float32),
-        tactile=rng.normal(0, 0.1, emb.TACTILE_DIM).astype(np.float32),
-        step=seed,
-    )

@@ -10,8 +10,9 @@
     frames = list(EpisodeReader(url).frames("ep-42"))
 
 Modules: ``schema`` (keys and ids), ``records`` (typed records and their msgpack form), ``writer``
-(bounded queue, pipelined XADD, spill and replay), ``spill`` (the append-only spill file), ``ops``
-(idempotent Redis ops), ``drain`` (the writer's thread), ``reader``, ``synthetic`` (demo episodes).
+(the caller's side: validate, order, queue), ``outbox`` (queue, spill and counters shared by the writer
+and its thread), ``spill`` (the append-only spill file and its replay), ``ops`` (idempotent Redis ops),
+``drain`` (the writer's thread), ``reader``, ``synthetic`` (demo episodes).
 """
 
 from services.common.episode_log.config import WriterConfig, WriterStats, default_spill_dir

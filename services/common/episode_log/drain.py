@@ -11,39 +11,37 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import redis
 
-from services.common.episode_log.config import WriterStats
-from services.common.episode_log.ops import Applied, Op, apply_ops, pack_op, unpack_op
-from services.common.episode_log.spill import SpillLog, frame_record
-from services.common.errors import UnavailableError
-
-if TYPE_CHECKING:
-    from services.common.episode_log.writer import EpisodeWriter
+from services.common.episode_log.config import WriterConfig, WriterStats
+from services.common.episode_log.ops import Applied, Op, apply_ops, unpack_op
+from services.common.episode_log.outbox import Outbox
+from services.common.episode_log.spill import write_dead_letters
 
 log = logging.getLogger(__name__)
 DOWN_ERRORS = (redis.ConnectionError, redis.TimeoutError, OSError)
 """Errors meaning "Redis unreachable" (redis-py's BusyLoadingError is a ConnectionError)."""
-DEAD_LETTERS = "rejected.log"
-
-
-def write_dead_letters(directory: Path, ops: list[Op]) -> None:
-    """Keep ops Redis cannot take in order in ``rejected.log`` (same framing as the spill)."""
-    log.error("episode log: %d op(s) could not be placed in order; kept in %s", len(ops), directory / DEAD_LETTERS)
-    directory.mkdir(parents=True, exist_ok=True)
-    with open(directory / DEAD_LETTERS, "ab") as f:
-        f.write(b"".join(frame_record(pack_op(op)) for op in ops))
 
 
 class Drainer:
-    """Background writer thread for one ``EpisodeWriter`` (which owns the queue, spill and lock)."""
+    """Background writer thread for one episode: takes records out of its ``Outbox`` into Redis.
 
-    def __init__(self, writer: EpisodeWriter, client: redis.Redis) -> None:
-        self._w = writer
+    Args:
+        outbox: the queue, spill and counters it shares with the episode's writer.
+        client: a Redis connection of its own (closed on ``stop``).
+        config: batch size, backoff, fsync interval and socket timeout.
+        episode_id: names the thread and the log lines.
+        url: the Redis URL, for error messages.
+    """
+
+    def __init__(self, outbox: Outbox, client: redis.Redis, config: WriterConfig, *, episode_id: str, url: str) -> None:
+        self._box = outbox
         self._client = client
+        self._config = config
+        self._episode_id = episode_id
+        self._url = url
         self._wake = threading.Event()
         self._halt = threading.Event()
         self._idle = False
@@ -52,7 +50,7 @@ class Drainer:
         self._up, self._down_since, self._last_error = True, 0.0, ""
         self._duplicates = self._rejected = self._batches = self._outages = self._streak = 0
         self._last_sync = time.monotonic()
-        self._thread = threading.Thread(target=self._run, name=f"episode-log-{writer.episode_id}", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=f"episode-log-{episode_id}", daemon=True)
 
     def start(self) -> None:
         self._thread.start()
@@ -67,7 +65,7 @@ class Drainer:
         self._halt.set()
         self._wake.set()
         if self._thread.is_alive() and self._thread is not threading.current_thread():
-            self._thread.join(timeout=4 * self._w.config.socket_timeout + 2.0)
+            self._thread.join(timeout=4 * self._config.socket_timeout + 2.0)
         self._client.close()
 
     def wait_done(self, target: int, timeout: float | None) -> bool:
@@ -77,27 +75,27 @@ class Drainer:
 
     def reason(self) -> str:
         """Why records are still pending, in one line."""
-        w = self._w
-        where = f"{w._spill.pending} spilled in {w._spill.dir}, {len(w._queue)} in memory"
+        box = self._box
+        where = box.where()
         if not self._up:
             since = time.strftime("%H:%M:%S", time.localtime(self._down_since))
-            return f"Redis at {w.url} unreachable since {since} ({self._last_error}); {where}"
-        return f"{w._submitted - self._done} records pending ({where}); last error: {self._last_error or 'none'}"
+            return f"Redis at {self._url} unreachable since {since} ({self._last_error}); {where}"
+        return f"{box.submitted - self._done} records pending ({where}); last error: {self._last_error or 'none'}"
 
     def stats(self) -> WriterStats:
-        w = self._w
+        box = self._box
         return WriterStats(
-            submitted=w._submitted,
+            submitted=box.submitted,
             written=self._done,
-            pending=w._submitted - self._done,
-            spilled=w._spill.pending,
+            pending=box.submitted - self._done,
+            spilled=box.spill.pending,
             duplicates=self._duplicates,
             rejected=self._rejected,
             batches=self._batches,
             outages=self._outages,
             redis_up=self._up,
             last_error=self._last_error,
-            spill_dir=w._spill.dir,
+            spill_dir=box.spill.dir,
         )
 
     # --- the loop ---------------------------------------------------------------------------
@@ -109,24 +107,24 @@ class Drainer:
                 self._sleep_idle()
             elif batch and not self._write(batch, from_spill):
                 self._wait_for_redis()
-            if self._w._spilling and time.monotonic() - self._last_sync >= self._w.config.sync_interval_s:
+            if self._box.spilling and time.monotonic() - self._last_sync >= self._config.sync_interval_s:
                 self._sync()
 
     def _next_batch(self) -> tuple[list[Any] | None, bool]:
         """``(items, from_spill)``; items None when idle, [] when the caller should simply loop again."""
-        w, n = self._w, self._w.config.batch_size
-        with w._lock:
-            if w._queue:
-                q = w._queue
+        box, n = self._box, self._config.batch_size
+        with box.lock:
+            if box.queue:
+                q = box.queue
                 return [q.popleft() for _ in range(min(n, len(q)))], False
-            if not w._spilling:
+            if not box.spilling:
                 return None, False
-        bodies = w._spill.peek(n)
+        bodies = box.spill.peek(n)
         if bodies:
             return bodies, True
-        with w._lock:
-            if w._spill.drained():
-                w._spilling = False  # spill replayed to its end: callers go back to the queue
+        with box.lock:
+            if box.spill.drained():
+                box.spilling = False  # spill replayed to its end: callers go back to the queue
         return [], True
 
     def _write(self, batch: list[Any], from_spill: bool) -> bool:
@@ -146,9 +144,9 @@ class Drainer:
 
     def _settle(self, res: Applied, from_spill: bool) -> None:
         if res.rejected:
-            write_dead_letters(self._w._spill.dir, res.rejected)
+            write_dead_letters(self._box.spill.dir, res.rejected)
         if from_spill:
-            self._w._spill.commit(res.done)
+            self._box.spill.commit(res.done)
         self._duplicates += res.duplicates
         self._rejected += len(res.rejected)
         self._batches += 1
@@ -158,28 +156,25 @@ class Drainer:
 
     def _went_down(self, exc: BaseException, held: list[tuple[int, Op]]) -> None:
         """Redis failed: record why, and move what memory holds into the spill (oldest first)."""
-        w = self._w
+        box = self._box
         self._last_error = f"{type(exc).__name__}: {exc}"
         if self._up:
             self._up, self._down_since = False, time.time()
             self._outages += 1
-            log.warning("episode %s: Redis unavailable (%s); spilling to %s", w.episode_id, exc, w._spill.dir)
-        with w._lock:
-            rest = held + list(w._queue)
-            w._queue.clear()
-            w._spilling = True
-        if not rest:
-            return
+            log.warning("episode %s: Redis unavailable (%s); spilling to %s", self._episode_id, exc, box.spill.dir)
+        with box.lock:
+            rest = held + box.take_memory()
+            box.spilling = True
         try:
-            w._spill.prepend(rest[0][0], [pack_op(op) for _, op in rest])
+            box.spill_memory(rest)
         except OSError as err:  # disk trouble too: keep the records in memory, still oldest first
-            log.error("episode %s: cannot spill (%s); holding %d records in memory", w.episode_id, err, len(rest))
-            with w._lock:
-                w._queue.extendleft(reversed(rest))
+            log.error("episode %s: cannot spill (%s); holding %d records in memory", self._episode_id, err, len(rest))
+            with box.lock:
+                box.queue.extendleft(reversed(rest))
 
     def _wait_for_redis(self) -> None:
         """Back off (doubling) until PING answers or the writer stops."""
-        cfg = self._w.config
+        cfg = self._config
         while not self._halt.is_set():
             self._streak += 1
             if self._halt.wait(min(cfg.backoff_min_s * 2 ** (self._streak - 1), cfg.backoff_max_s)):
@@ -191,14 +186,14 @@ class Drainer:
                 self._last_error = f"{type(exc).__name__}: {exc}"
                 continue
             if not self._up:
-                log.warning("episode %s: Redis back after %.1f s", self._w.episode_id, time.time() - self._down_since)
+                log.warning("episode %s: Redis back after %.1f s", self._episode_id, time.time() - self._down_since)
             self._up = True
             return
 
     def _sleep_idle(self) -> None:
         self._idle = True
-        with self._w._lock:
-            busy = bool(self._w._queue) or self._w._spilling
+        with self._box.lock:
+            busy = bool(self._box.queue) or self._box.spilling
         if not busy:
             self._wake.wait(0.5)
         self._wake.clear()
@@ -207,30 +202,6 @@ class Drainer:
     def _sync(self) -> None:
         self._last_sync = time.monotonic()
         try:
-            self._w._spill.sync()
+            self._box.spill.sync()
         except OSError as exc:
-            log.error("episode %s: spill fsync failed: %s", self._w.episode_id, exc)
-
-
-def replay_directory(client: redis.Redis, directory: Path) -> int:
-    """Replay one episode's leftover spill into Redis, in order; returns the ops replayed.
-
-    Do not point it at the spill of a writer that is still running.
-    """
-    spill = SpillLog(directory)
-    n = 0
-    try:
-        while bodies := spill.peek(256):
-            res = apply_ops(client, [unpack_op(b) for b in bodies])
-            if res.rejected:
-                write_dead_letters(directory, res.rejected)
-            spill.commit(res.done)
-            n += res.done
-            if res.error is not None:
-                raise UnavailableError(f"replay of {directory} stopped: {res.error}")
-        spill.drained()
-    finally:
-        spill.close()
-    if not spill.segments and not any(directory.iterdir()):
-        directory.rmdir()
-    return n
+            log.error("episode %s: spill fsync failed: %s", self._episode_id, exc)

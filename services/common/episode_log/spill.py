@@ -13,6 +13,9 @@ nothing that was appended. ``sync()`` fsyncs the newest segment and the director
 it about once a second while spilling, after moving memory to disk, and on close, so a power loss
 loses at most about a second of spilled records. A torn or corrupt record (power loss) ends its
 segment's replay with a logged error.
+
+``replay_directory`` replays a directory left behind (e.g. by a crash) into Redis; ops Redis cannot
+place in order go to ``rejected.log`` beside the segments, in the same framing.
 """
 
 from __future__ import annotations
@@ -25,9 +28,15 @@ import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
+import redis
+
+from services.common.episode_log.ops import Op, apply_ops, pack_op, unpack_op
+from services.common.errors import UnavailableError
+
 log = logging.getLogger(__name__)
 _HEADER = struct.Struct("<II")
 SUFFIX = ".spill"
+DEAD_LETTERS = "rejected.log"
 
 
 def frame_record(body: bytes) -> bytes:
@@ -38,7 +47,7 @@ def frame_record(body: bytes) -> bytes:
 class SpillLog:
     """The ordered spill segments of one episode.
 
-    ``append`` is called by the writer's callers (under the writer's lock), ``prepend``, ``peek`` and
+    ``append`` is called by the writer's callers (under the ``Outbox`` lock), ``prepend``, ``peek`` and
     ``commit`` by its drain thread alone; an internal lock guards the segment list between them.
 
     Args:
@@ -146,7 +155,7 @@ class SpillLog:
     def drained(self) -> bool:
         """True, with the last segment removed, when every record is committed.
 
-        Call it under the writer's lock, so that no append can slip in between the check and the
+        Call it under the ``Outbox`` lock, so that no append can slip in between the check and the
         writer switching back to its in-memory queue.
         """
         with self._mu:
@@ -214,3 +223,38 @@ class SpillLog:
                     return
                 pos += _HEADER.size + length
                 yield body, pos
+
+
+def write_dead_letters(directory: Path, ops: list[Op]) -> None:
+    """Keep ops Redis cannot take in order in ``rejected.log`` (same framing as the spill)."""
+    log.error("episode log: %d op(s) could not be placed in order; kept in %s", len(ops), directory / DEAD_LETTERS)
+    directory.mkdir(parents=True, exist_ok=True)
+    with open(directory / DEAD_LETTERS, "ab") as f:
+        f.write(b"".join(frame_record(pack_op(op)) for op in ops))
+
+
+def replay_directory(client: redis.Redis, directory: Path) -> int:
+    """Replay one episode's leftover spill into Redis, in order; returns the ops replayed.
+
+    Do not point it at the spill of a writer that is still running.
+
+    Raises:
+        UnavailableError: Redis failed part-way (what was replayed stays replayed).
+    """
+    spill = SpillLog(directory)
+    n = 0
+    try:
+        while bodies := spill.peek(256):
+            res = apply_ops(client, [unpack_op(b) for b in bodies])
+            if res.rejected:
+                write_dead_letters(directory, res.rejected)
+            spill.commit(res.done)
+            n += res.done
+            if res.error is not None:
+                raise UnavailableError(f"replay of {directory} stopped: {res.error}")
+        spill.drained()
+    finally:
+        spill.close()
+    if not spill.segments and not any(directory.iterdir()):
+        directory.rmdir()
+    return n

@@ -18,6 +18,7 @@ from services.common.episode_log.config import WriterConfig
 from services.common.episode_log.records import Event, Frame, ImageRecord
 from services.common.episode_log.writer import EpisodeWriter
 from services.common.errors import ValidationError
+from services.common.skills import DEFAULT_SKILL
 
 _GRAVITY_NM = np.array([8.0, 6.0, 2.0, 4.0, 1.0, 0.8, 0.3] * 2, dtype=np.float32)
 """Peak gravity torque per arm joint (shoulder ... wrist), both arms."""
@@ -152,7 +153,7 @@ def record_synthetic_episode(
         if step % emb.ACTION_HORIZON == 5:
             event("chunk_received", step, observation_step=step - 5, horizon=emb.ACTION_HORIZON, latency_ms=98.0)
         if step == int(ticks * 0.4):
-            event("copilot_engage", step, side="right", skill="hold")
+            event("copilot_engage", step, side="right", skill=DEFAULT_SKILL)
         if step == int(ticks * 0.6):
             event("copilot_release", step, side="right")
         w.append_frame(_frame(step, rng, phase, t0, ticks))

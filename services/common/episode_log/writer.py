@@ -29,10 +29,8 @@ from __future__ import annotations
 import atexit
 import contextlib
 import logging
-import threading
 import time
 import weakref
-from collections import deque
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -41,9 +39,10 @@ import redis
 from services.common.episode_log import schema
 from services.common.episode_log.config import MODES, WriterConfig, WriterStats
 from services.common.episode_log.drain import Drainer
-from services.common.episode_log.ops import Op, pack_op
+from services.common.episode_log.ops import Op
+from services.common.episode_log.outbox import Outbox
 from services.common.episode_log.records import Event, Frame, ImageRecord
-from services.common.episode_log.spill import SpillLog
+from services.common.episode_log.spill import SpillLog, replay_directory
 from services.common.errors import ConflictError, UnavailableError, ValidationError
 from services.common.redis_conn import connect
 
@@ -87,17 +86,16 @@ class EpisodeWriter:
         self.config = cfg = config or WriterConfig()
         self.url = url
         self._keys = schema.episode_keys(episode_id)
-        self._lock = threading.Lock()
-        self._queue: deque[tuple[int, Op]] = deque()
-        self._spill = SpillLog(cfg.resolved_spill_dir() / episode_id)
-        self._seq = self._spill.next_seq
-        self._spilling = len(self._spill) > 0  # leftovers of an earlier run go first
-        self._submitted = len(self._spill)
+        spill = SpillLog(cfg.resolved_spill_dir() / episode_id)
+        self._box = Outbox(spill, cfg.queue_size)  # leftovers of an earlier run go first
+        self._lock = self._box.lock
+        self._seq = spill.next_seq
         self._closed = False
         self._last_frame, self._last_image, self._last_event = -1, (-1, -1), (-1, -1)
         self.n_frames = self.n_images = self.n_events = 0
         self._started_at = time.time()
-        self._drainer = Drainer(self, connect(url, socket_timeout=cfg.socket_timeout))
+        client = connect(url, socket_timeout=cfg.socket_timeout)
+        self._drainer = Drainer(self._box, client, cfg, episode_id=episode_id, url=url)
         with self._lock:
             self._submit(("hnx", self._keys[0], "started_at", repr(self._started_at)))
             self._submit(("h", self._keys[0], start_meta))
@@ -173,20 +171,14 @@ class EpisodeWriter:
             self._submit(("h", self._keys[0], _strings(fields)))
 
     def _submit(self, op: Op) -> None:
-        """Queue ``op``, or spill it when the queue is full or Redis is away. Caller holds ``_lock``."""
+        """Hand ``op`` to the outbox (queue, or spill when full or Redis is away). Caller holds ``_lock``."""
         if self._closed:
             raise ConflictError(f"episode {self.episode_id}: the writer is closed")
-        seq = self._seq
-        if not self._spilling and len(self._queue) < self.config.queue_size:
-            self._queue.append((seq, op))
-        else:
-            self._spilling = True  # from now on newer records go after the spill, keeping order
-            try:
-                self._spill.append(seq, pack_op(op))
-            except OSError as exc:
-                raise UnavailableError(f"episode log: queue full and spill failed ({exc})") from exc
-        self._seq = seq + 1
-        self._submitted += 1
+        try:
+            self._box.put(self._seq, op)
+        except OSError as exc:
+            raise UnavailableError(f"episode log: queue full and spill failed ({exc})") from exc
+        self._seq += 1
         self._drainer.wake()
 
     # --- lifecycle --------------------------------------------------------------------------
@@ -199,7 +191,7 @@ class EpisodeWriter:
                 since when, how much is spilled where). Nothing is lost; writing goes on.
         """
         with self._lock:
-            target = self._submitted
+            target = self._box.submitted
         if not self._drainer.wait_done(target, timeout):
             raise UnavailableError(f"episode {self.episode_id}: flush timed out: {self._drainer.reason()}")
 
@@ -217,7 +209,7 @@ class EpisodeWriter:
             end |= {"n_images": self.n_images, "n_events": self.n_events, "last_step": self._last_frame}
             self._submit(("h", self._keys[0], _strings(end)))
             self._closed = True
-            target = self._submitted
+            target = self._box.submitted
         ok = self._drainer.wait_done(target, timeout)
         reason = self._drainer.reason()
         self._shutdown()
@@ -230,14 +222,13 @@ class EpisodeWriter:
         self._drainer.stop()
         with self._lock:
             self._closed = True
-            mem = list(self._queue)
-            self._queue.clear()
-        if mem:
-            self._spill.prepend(mem[0][0], [pack_op(op) for _, op in mem])
-        self._spill.close()
-        if not self._spill.segments:
+            mem = self._box.take_memory()
+        spill = self._box.spill
+        self._box.spill_memory(mem)
+        spill.close()
+        if not spill.segments:
             with contextlib.suppress(OSError):  # a dead-letter file is there
-                self._spill.dir.rmdir()
+                spill.dir.rmdir()
 
     def stats(self) -> WriterStats:
         """Counters for health checks and tests."""
@@ -271,8 +262,6 @@ def replay_spill(url: str, spill_dir: str | Path | None = None, episode_id: str 
     Raises:
         redis.ConnectionError, redis.TimeoutError: Redis unreachable (what was replayed stays replayed).
     """
-    from services.common.episode_log.drain import replay_directory
-
     root = Path(spill_dir) if spill_dir is not None else WriterConfig().resolved_spill_dir()
     dirs = [root / episode_id] if episode_id else sorted(p for p in root.glob("*") if p.is_dir())
     client = connect(url)
@@ -302,7 +291,7 @@ def _close_at_exit() -> None:
     """At interpreter exit: give each open writer a moment to flush, then spill the rest to disk."""
     for w in list(_LIVE):
         try:
-            w._drainer.wait_done(w._submitted, w.config.exit_flush_s)
+            w._drainer.wait_done(w._box.submitted, w.config.exit_flush_s)
             w._shutdown()
         except (OSError, redis.RedisError) as exc:  # exit path: report, never raise
             log.error("episode %s: shutdown at exit failed: %s", w.episode_id, exc)

@@ -10,18 +10,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.common import embodiment as emb
+from services.common.arrays import frozen_array
 from services.common.errors import ValidationError
-
-
-def _frozen(name: str, value: object, dim: int) -> np.ndarray:
-    if isinstance(value, np.ndarray) and value.dtype == np.float32 and value.shape == (dim,):
-        arr = value.copy()  # the common case, on the loop thread every tick
-    else:
-        arr = np.array(value, dtype=np.float32, copy=True).reshape(-1)
-    if arr.shape != (dim,):
-        raise ValidationError(name, f"expected shape [{dim}], got {list(arr.shape)}")
-    arr.flags.writeable = False
-    return arr
 
 
 @dataclass(frozen=True)
@@ -43,10 +33,9 @@ class RobotState:
     time: float = 0.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "qpos", _frozen("qpos", self.qpos, emb.STATE_DIM))
-        object.__setattr__(self, "qvel", _frozen("qvel", self.qvel, emb.STATE_DIM))
-        object.__setattr__(self, "force", _frozen("force", self.force, emb.FORCE_DIM))
-        object.__setattr__(self, "tactile", _frozen("tactile", self.tactile, emb.TACTILE_DIM))
+        dims = {"qpos": emb.STATE_DIM, "qvel": emb.STATE_DIM, "force": emb.FORCE_DIM, "tactile": emb.TACTILE_DIM}
+        for name, dim in dims.items():  # NaN is allowed: a reading reports what the sensor said
+            object.__setattr__(self, name, frozen_array(name, getattr(self, name), (dim,), finite=False, flatten=True))
 
 
 @dataclass(frozen=True)
@@ -59,7 +48,8 @@ class JointLimits:
 
     def __post_init__(self) -> None:
         for name in ("lower", "upper", "max_delta"):
-            object.__setattr__(self, name, _frozen(name, getattr(self, name), emb.STATE_DIM))
+            value = frozen_array(name, getattr(self, name), (emb.STATE_DIM,), finite=False, flatten=True)
+            object.__setattr__(self, name, value)
         if not (np.all(np.isfinite(self.lower)) and np.all(np.isfinite(self.upper))):
             raise ValidationError("limits", "position limits must be finite")
         if np.any(self.lower > self.upper):
@@ -100,6 +90,9 @@ class RobotBackend(abc.ABC):
 
     name: str = "abstract"
     clock: ClockSpec = ClockSpec()
+    deadline_misses: int = 0
+    """Commands the robot applied after their deadline, since connect (hardware counts them; a sim never misses)."""
+    _connected: bool = False
 
     @abc.abstractmethod
     def connect(self) -> None:
@@ -151,7 +144,8 @@ class RobotBackend(abc.ABC):
 
     @property
     def connected(self) -> bool:
-        return getattr(self, "_connected", False)
+        """Whether :meth:`connect` has succeeded and :meth:`disconnect` has not been called since."""
+        return self._connected
 
     def info(self) -> dict[str, object]:
         """Static facts for ``/v1/robot/state`` and logs."""

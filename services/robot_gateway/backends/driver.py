@@ -139,7 +139,7 @@ class ReferenceDriver:
 
 def main(argv: list[str] | None = None) -> None:
     """Run the reference driver (see the module docstring)."""
-    from services.robot_gateway.backends.registry import make_backend
+    from services.robot_gateway.backends.registry import backend_options, make_backend
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--listen", default="unix:/tmp/dexmode-robot.sock")
@@ -148,10 +148,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--record", default="", help="append every received target (raw float32 [63]) to this file")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s driver %(levelname)s %(message)s")
-    opts: dict[str, Any] = {"clock": "lockstep"}
-    if args.robot == "mujoco":
-        opts["scene"] = args.scene
-    ReferenceDriver(make_backend(args.robot, **opts), args.listen, record=args.record).serve_forever()
+    opts = backend_options(args.robot, clock="lockstep", scene=args.scene)  # the robot's own clock: lockstep
+    ReferenceDriver(make_backend(args.robot, opts), args.listen, record=args.record).serve_forever()
 
 
 if __name__ == "__main__":

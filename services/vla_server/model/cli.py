@@ -37,11 +37,11 @@ def info(
     as_json: bool = typer.Option(False, "--json", help="print JSON"),
 ) -> None:
     """Parameter counts per component of a preset."""
-    from services.common.errors import NotFoundError
+    from services.common.names import UnknownNameError
 
     try:
         counts = param_counts(preset)
-    except NotFoundError as e:
+    except UnknownNameError as e:
         typer.echo(str(e), err=True)
         raise typer.Exit(2) from None
     if as_json:

@@ -10,13 +10,12 @@ Widths follow openpi's ``gemma.get_config`` and SigLIP So400m/14; the action/sta
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from services.common import embodiment as emb
-from services.common.errors import NotFoundError
+from services.common.names import lookup
 
 
 @dataclass(frozen=True)
@@ -197,10 +196,9 @@ def get_preset(name: str, **overrides: Any) -> ModelConfig:
     """A fresh config for a named preset; a typo gets the closest names in the error.
 
     ``overrides`` replace top-level fields, e.g. ``get_preset("tiny", no_force=True)``.
+
+    Raises:
+        UnknownNameError: no preset has that name.
     """
-    try:
-        cfg = _PRESETS[name]()
-    except KeyError:
-        close = difflib.get_close_matches(name, _PRESETS, n=3, cutoff=0.3)
-        raise NotFoundError(f"unknown model preset {name!r}; did you mean {close}? (known: {preset_names()})") from None
+    cfg = lookup(_PRESETS, name, "model preset", cutoff=0.3)()
     return dataclasses.replace(cfg, **overrides) if overrides else cfg

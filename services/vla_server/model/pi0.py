@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from jaxtyping import Bool, Float
+from jaxtyping import Bool, Float, Int
 from torch import Tensor, nn
 
 from services.common import embodiment as emb
@@ -45,7 +45,7 @@ class PrefixCache:
 
 
 class ModeVLA(nn.Module):
-    """pi0 + MoDE. ``compute_loss`` for training, ``sample_actions`` for inference."""
+    """pi0 + MoDE. ``compute_loss`` for training; ``sample_actions`` (and ``…_with_counts``) for inference."""
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -210,23 +210,38 @@ class ModeVLA(nn.Module):
 
     # --- inference -------------------------------------------------------------------------------
 
-    @torch.no_grad()
     def sample_actions(
         self,
         inputs: ModelInputs,
         noise: Float[Tensor, "b h a"] | None = None,
         num_steps: int = 10,
-        return_aux: bool = False,
         use_cache: bool = True,
         prefix: Float[Tensor, "b h a"] | None = None,
         prefix_weight: Float[Tensor, "b h"] | None = None,
-    ) -> Tensor | tuple[Tensor, Tensor]:
+    ) -> Float[Tensor, "b h a"]:
         """Integrate t = 1 → 0 with ``num_steps`` Euler steps; ``[b, H, 64]`` float32.
 
-        Each request's result depends only on its own inputs and noise (no cross-batch op in eval),
-        so a batched call equals the single calls. With ``return_aux`` also returns per-request expert
-        token counts ``[b, E]`` summed over the denoising steps. ``use_cache=False`` recomputes the
-        prefix every step (the reference path for tests and benchmarks).
+        The arguments are those of :meth:`sample_actions_with_counts`, which also returns the expert counts.
+        """
+        actions, _ = self.sample_actions_with_counts(inputs, noise, num_steps, use_cache, prefix, prefix_weight)
+        return actions
+
+    @torch.no_grad()
+    def sample_actions_with_counts(
+        self,
+        inputs: ModelInputs,
+        noise: Float[Tensor, "b h a"] | None = None,
+        num_steps: int = 10,
+        use_cache: bool = True,
+        prefix: Float[Tensor, "b h a"] | None = None,
+        prefix_weight: Float[Tensor, "b h"] | None = None,
+    ) -> tuple[Float[Tensor, "b h a"], Int[Tensor, "b e"]]:
+        """Integrate t = 1 → 0 with ``num_steps`` Euler steps: actions ``[b, H, 64]`` float32 and expert counts.
+
+        The counts ``[b, E]`` are each request's expert tokens summed over the denoising steps (zeros
+        without MoDE). Each request's result depends only on its own inputs and noise (no cross-batch op
+        in eval), so a batched call equals the single calls. ``use_cache=False`` recomputes the prefix
+        every step (the reference path for tests and benchmarks).
 
         Real-time chunking by inpainting: with ``prefix`` (actions the robot will still execute, in model
         units) and ``prefix_weight`` ``w ∈ [0, 1]`` per step, after every Euler step the sample is pulled
@@ -261,4 +276,4 @@ class ModeVLA(nn.Module):
                 counts += stats.counts
         if cfg.no_copilot:
             x[..., emb.TRIGGER] = 0.0
-        return (x, counts) if return_aux else x
+        return x, counts

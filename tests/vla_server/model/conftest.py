@@ -17,6 +17,12 @@ with install_import_hook("services.vla_server.model", "beartype.beartype"):
     from services.vla_server.model import ModelConfig, ModelInputs, ModeVLA, build_model, get_preset
 
 RUNTIME_CHECKED = not _already
+"""True when the model package was first imported under the hook above, so its annotations are checked."""
+if not RUNTIME_CHECKED:  # imported earlier (a plugin or another conftest): the shape checks would be silently off
+    raise RuntimeError(
+        "services.vla_server.model was imported before tests/vla_server/model/conftest.py installed the "
+        "jaxtyping/beartype import hook, so runtime shape checks are off; import it lazily elsewhere"
+    )
 
 
 def make_inputs(cfg: ModelConfig, b: int = 2, seed: int = 0) -> ModelInputs:

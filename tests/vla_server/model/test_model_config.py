@@ -8,7 +8,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from services.common.errors import NotFoundError
+from services.common.names import UnknownNameError
 from services.vla_server.model import ModelConfig, build_model, get_preset
 from services.vla_server.model.cli import app, param_counts
 from services.vla_server.model.config import preset_names
@@ -24,7 +24,7 @@ def test_every_preset_builds_on_meta(name):
 
 
 def test_unknown_preset_suggests_closest():
-    with pytest.raises(NotFoundError, match=r"did you mean \['paper'\]"):
+    with pytest.raises(UnknownNameError, match="did you mean 'paper'"):
         get_preset("papr")
 
 

@@ -7,25 +7,32 @@ import time
 
 import pytest
 import torch
+from jaxtyping import TypeCheckError
 
 from services.common import embodiment as emb
 from services.vla_server.model import ModeVLA, build_model, get_preset
 
 
 def test_runtime_shape_checks_are_on(tiny_model, make_inputs):
+    """Only the jaxtyping/beartype hook raises TypeCheckError; torch's own shape errors do not count."""
     from services.vla_server.model.gemma import apply_rope
+    from services.vla_server.model.pi0 import posemb_sincos
 
-    with pytest.raises(Exception, match="(?i)type|shape|dimension"):
+    with pytest.raises(TypeCheckError):
+        posemb_sincos(torch.zeros(2, 3), 8, 4e-3, 4.0)  # t must be [b]
+    with pytest.raises(TypeCheckError):
         apply_rope(torch.zeros(2, 3, 4), torch.zeros(2, 4, dtype=torch.long), 10_000.0)  # rank 3, not 4
     inputs = make_inputs(tiny_model.config)
-    with pytest.raises(Exception, match="(?i)type|shape|dimension"):
+    with pytest.raises(TypeCheckError):
         tiny_model.embed_suffix(inputs.state, torch.zeros(2, 5), torch.zeros(2))  # x_t must be b h a
+    with pytest.raises(TypeCheckError):
+        tiny_model.sample_actions(inputs, noise=torch.zeros(2, 5))  # noise must be b h a
 
 
 def test_sample_shapes_and_dtype(tiny_model, make_inputs, make_noise):
     cfg = tiny_model.config
     inputs = make_inputs(cfg, b=3)
-    actions, counts = tiny_model.sample_actions(inputs, noise=make_noise(cfg, b=3), return_aux=True)
+    actions, counts = tiny_model.sample_actions_with_counts(inputs, noise=make_noise(cfg, b=3))
     assert actions.shape == (3, cfg.action_horizon, emb.ACTION_DIM) and actions.dtype == torch.float32
     assert counts.shape == (3, cfg.mode.num_experts)
     # 10 steps x (H force + H tactile) tokens, each routed to exactly one expert
@@ -53,9 +60,9 @@ def test_denoise_step_equals_joint_forward(tiny_model, make_inputs, make_noise):
 def test_batched_equals_single(tiny_model, make_inputs, make_noise):
     cfg = tiny_model.config
     inputs, noise = make_inputs(cfg, b=3), make_noise(cfg, b=3)
-    batched, counts = tiny_model.sample_actions(inputs, noise=noise, return_aux=True)
+    batched, counts = tiny_model.sample_actions_with_counts(inputs, noise=noise)
     for i in range(3):
-        single, c = tiny_model.sample_actions(inputs[i], noise=noise[i : i + 1], return_aux=True)
+        single, c = tiny_model.sample_actions_with_counts(inputs[i], noise=noise[i : i + 1])
         torch.testing.assert_close(batched[i : i + 1], single, atol=1e-5, rtol=0)
         assert torch.equal(counts[i : i + 1], c)
 

@@ -22,8 +22,8 @@ from typing import Any
 import torch
 from rsl_rl.env import VecEnv
 
-from services.copilot_server.metrics import EpisodeStats, MetricsLog
 from services.copilot_server.policy import StudentPolicy, TeacherPolicy
+from services.copilot_server.training.metrics import EpisodeStats, MetricsLog
 
 
 @dataclass(frozen=True)

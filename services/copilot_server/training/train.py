@@ -21,18 +21,19 @@ from typing import Any
 import torch
 from safetensors.torch import save_file
 
+from services.common.skills import TRAINED_SKILL, skill_spec
 from services.copilot_server.checkpoint import OUTPUT_ROOT, ObsSpec, SkillConfig, file_digest, skill_dir
-from services.copilot_server.envs import EnvSpec, make_env
-from services.copilot_server.metrics import MetricsLog
-from services.copilot_server.student import StudentConfig, StudentTrainer
-from services.copilot_server.teacher import TeacherConfig, TeacherTrainer
+from services.copilot_server.training.envs import EnvSpec, make_env
+from services.copilot_server.training.metrics import MetricsLog
+from services.copilot_server.training.student import StudentConfig, StudentTrainer
+from services.copilot_server.training.teacher import TeacherConfig, TeacherTrainer
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 @dataclass(frozen=True)
 class TrainOptions:
-    skill: str = "rotate"
+    skill: str = TRAINED_SKILL
     objects: str = "all"
     teacher_steps: int = 20_000_000
     student_steps: int = 2_000_000
@@ -123,7 +124,7 @@ class Exporter:
             adapt_hidden=s.adapt_hidden,
             encoder_hidden=t.encoder_hidden,
             checkpoint_id=checkpoint_id,
-            axis_agnostic=self.opts.skill == "hold",
+            axis_agnostic=skill_spec(self.opts.skill).axis_agnostic,
             training=self.record,
         )
 

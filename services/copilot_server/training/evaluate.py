@@ -1,6 +1,7 @@
 """``dexmode eval copilot``: the Table-I analog per object for the student, the teacher and the gait baseline.
 
-A trial is one randomized episode (domain randomization on, seeds disjoint from training) run for 20 s:
+A trial is one randomized episode (domain randomization on, seeds disjoint from training) run for 20 s; its
+success rule is the skill's (``services.common.skills.SkillSpec.succeeded``):
 
 - ``rotate``: success = the object turned ≥ 2π about the target axis within 20 s and was never dropped;
 - ``hold``: success = the object was never dropped in 20 s of random wrenches.
@@ -11,7 +12,6 @@ Per object: success rate, drop rate, mean rotation speed about the axis (rad/s, 
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,11 +21,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from services.common.skills import DEFAULT_AXIS, TRAINED_SKILL, skill_spec
 from services.copilot_server.checkpoint import CHECKPOINT_ROOT, skill_dir
-from services.copilot_server.envs import SKILL_PRESETS, sim_config
 from services.copilot_server.experts import ExpertMixture, TeacherSet, load_student_policy, load_teacher_policy
-from services.copilot_server.gait_baseline import FingerGait
 from services.copilot_server.policy import StudentPolicy, TeacherPolicy
+from services.copilot_server.training.envs import sim_config
+from services.copilot_server.training.gait_baseline import FingerGait
 
 Controller = Callable[[dict[str, np.ndarray], Any], np.ndarray]
 """``(obs, env) -> Δθ [N, 22]``: obs is the sim's dict (``policy``, ``critic``)."""
@@ -33,9 +34,9 @@ Controller = Callable[[dict[str, np.ndarray], Any], np.ndarray]
 
 @dataclass(frozen=True)
 class EvalOptions:
-    skill: str = "rotate"
+    skill: str = TRAINED_SKILL
     trials: int = 30
-    axis: str = "z+"
+    axis: str = DEFAULT_AXIS
     objects: tuple[str, ...] = ("pingpong", "tennis", "apple")
     seed: int = 1000
     baseline: bool = True
@@ -76,10 +77,11 @@ def teacher_controller(policy: TeacherPolicy) -> Controller:
 def gait_controller(skill: str, axis: str, seed: int) -> Controller:
     """Open loop: the gait's joint targets turned into Δθ from the env's own last targets."""
     state: dict[str, FingerGait] = {}
+    hold = skill_spec(skill).axis_agnostic  # an axis-agnostic skill gets the hold gait
 
     def act(obs: dict[str, np.ndarray], env: Any) -> np.ndarray:
         if "gait" not in state:
-            state["gait"] = FingerGait(env.targets.copy(), axis=axis, hold=skill == "hold", seed=seed, dt=env.dt)
+            state["gait"] = FingerGait(env.targets.copy(), axis=axis, hold=hold, seed=seed, dt=env.dt)
         q_ref = state["gait"].next()
         return np.clip((q_ref - env.targets) / env.cfg.action_scale, -1.0, 1.0)
 
@@ -92,8 +94,9 @@ def run_trials(
     """``trials`` parallel episodes of ``seconds``; returns success/drop rates and mean rad/s."""
     from sim.envs.inhand import InHandVecEnv
 
-    preset = "hold" if skill == "hold" else f"rotate_{axis}"
-    if preset not in SKILL_PRESETS[skill]:
+    spec = skill_spec(skill)
+    preset = spec.sim_preset(axis)
+    if preset not in spec.sim_presets:
         raise ValueError(f"skill {skill!r} has no axis {axis!r}")
     # One step past the horizon so no trial is cut by a time-out inside it.
     cfg = sim_config(skill, obj, preset, trials, threads, seed, episode_s=seconds + 1.0)
@@ -113,7 +116,7 @@ def run_trials(
         alive &= ~dropped
         best = np.where(alive, np.maximum(best, env.rotation), best)
     env.close()
-    success = alive & (best >= 2 * math.pi) if skill == "rotate" else alive
+    success = np.array([spec.succeeded(float(b), not a) for b, a in zip(best, alive, strict=True)], dtype=bool)
     rad_s = angle / np.maximum(held_s, env.dt)
     return {
         "success_rate": round(float(success.mean()), 4),
@@ -125,7 +128,8 @@ def run_trials(
 
 
 def _record_name(opts: EvalOptions) -> str:
-    return "eval.json" if opts.axis == "z+" or opts.skill == "hold" else f"eval_{opts.axis}.json"
+    axis_free = opts.axis == DEFAULT_AXIS or skill_spec(opts.skill).axis_agnostic
+    return "eval.json" if axis_free else f"eval_{opts.axis}.json"
 
 
 def default_out(opts: EvalOptions) -> Path:
@@ -175,9 +179,7 @@ def run_eval(opts: EvalOptions, out: Path | None = None, update_record: bool = F
         "trials_per_object": opts.trials,
         "seed": opts.seed,
         "seconds": opts.seconds,
-        "success": "rotation >= 2*pi about the axis within the horizon, no drop"
-        if opts.skill == "rotate"
-        else "no drop within the horizon",
+        "success": skill_spec(opts.skill).success_text,
         "checkpoint_id": cfg.checkpoint_id,
         "domain_randomization": True,
         "eval_wall_s": round(time.time() - t0, 1),

@@ -5,11 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
+from services.common.skills import SKILL_NAMES, skill_spec
 from services.common.types import HandObservation
 from services.copilot_server.engine import CopilotEngine
-from services.copilot_server.envs import make_env, obs_spec_of, sim_config
+from services.copilot_server.training.envs import make_env, obs_spec_of, sim_config
 from tests.copilot_server.conftest import write_checkpoint
 
 
@@ -68,12 +70,18 @@ def test_multi_object_vecenv_speaks_rsl_rl() -> None:
 
 
 def test_a_repeated_preset_gets_more_of_the_batch_and_an_unknown_one_is_refused() -> None:
-    import pytest
-
-    from services.copilot_server.envs import make_env
-
     env, spec = make_env("rotate", "pingpong", 6, 1, 0, presets="rotate_z+,rotate_z-,rotate_z-")
     assert [e.cfg.axis for e in env.envs] == ["z+", "z-", "z-"] and spec.axes == ("z+", "z-")
     env.close()
     with pytest.raises(ValueError, match="not 'rotate' presets"):
         make_env("rotate", "pingpong", 6, 1, 0, presets="hold")
+
+
+@pytest.mark.parametrize("skill", SKILL_NAMES)
+def test_each_skill_trains_on_its_registered_presets_with_its_reward_overrides(skill: str) -> None:
+    spec = skill_spec(skill)
+    for preset in spec.sim_presets:
+        cfg = sim_config(skill, "apple", preset, 2, 1, seed=0)
+        assert cfg.task == skill and (cfg.obj, cfg.num_envs) == ("apple", 2)
+        for term, scale in spec.reward_overrides.items():
+            assert getattr(cfg.rewards, term) == scale, term

@@ -17,10 +17,10 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
+from services.common.skills import skill_spec
 from services.copilot_server.checkpoint import ObsSpec
 
 OBJECTS = ("pingpong", "tennis", "apple")
-SKILL_PRESETS = {"rotate": ("rotate_z+", "rotate_z-"), "hold": ("hold",)}
 
 
 @dataclass(frozen=True)
@@ -46,25 +46,17 @@ def resolve_objects(objects: str) -> tuple[str, ...]:
     return names
 
 
-REWARD_OVERRIDES: dict[str, dict[str, float]] = {
-    # The integrated action turns exploration noise into a random walk of the targets, so the sim's default
-    # pose_diff (−0.1·‖q − q_grasp‖², ≈ −0.27/step after 10 s of σ = 0.6 noise) outweighs the clipped rotation
-    # reward (≤ 0.5/step) and PPO learns to freeze; even −0.02 still dominated the advantages in a first run.
-    # rot ×2 (≤ 1/step) makes turning the main signal; a drop (−10) still costs 10 steps of top-speed turning.
-    "rotate": {"rot": 2.0, "pose_diff": -0.01},
-    "hold": {},
-}
-"""Reward scales we settle on per skill, on top of the sim preset (``sim/envs/config.py``)."""
-
-
 def sim_config(skill: str, obj: str, preset: str, num_envs: int, threads: int, seed: int, **over: Any) -> Any:
-    """The sim's frozen config for one (object, preset) instance, with this skill's overrides."""
+    """The sim's frozen config for one (object, preset) instance, with the skill's reward overrides on top.
+
+    The overrides and why they were chosen live in the skill registry (``services/common/skills.py``).
+    """
     import dataclasses
 
     from sim.envs.config import get_config
 
     cfg = get_config(preset).replace(obj=obj, num_envs=num_envs, num_threads=threads, seed=seed)
-    rewards = dataclasses.replace(cfg.rewards, **REWARD_OVERRIDES.get(skill, {}))
+    rewards = dataclasses.replace(cfg.rewards, **skill_spec(skill).reward_overrides)
     return cfg.replace(rewards=rewards, **over)
 
 
@@ -158,10 +150,11 @@ def make_env(
     from sim.envs.inhand import InHandVecEnv
 
     names = resolve_objects(objects)
-    chosen = tuple(p for p in presets.split(",") if p) or SKILL_PRESETS[skill]
-    unknown = [p for p in chosen if p not in SKILL_PRESETS[skill]]
+    own = skill_spec(skill).sim_presets
+    chosen = tuple(p for p in presets.split(",") if p) or own
+    unknown = [p for p in chosen if p not in own]
     if unknown:
-        raise ValueError(f"presets {unknown} are not {skill!r} presets; choose from {list(SKILL_PRESETS[skill])}")
+        raise ValueError(f"presets {unknown} are not {skill!r} presets; choose from {list(own)}")
     parts = [(o, p) for o in names for p in chosen]
     per = max(1, num_envs // len(parts))
     envs = [
@@ -179,6 +172,6 @@ def make_env(
         joint_upper=tuple(float(x) for x in e0.q_hi),
         obs=obs_spec_of(e0),
         priv_dim=int(vec.get_observations()["privileged"].shape[1]),
-        env_config=_cfg_json(e0.cfg) | {"presets": list(presets), "objects": list(names)},
+        env_config=_cfg_json(e0.cfg) | {"presets": list(chosen), "objects": list(names)},
     )
     return vec, spec

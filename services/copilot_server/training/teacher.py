@@ -19,8 +19,8 @@ import torch
 from rsl_rl.env import VecEnv
 from rsl_rl.runners import OnPolicyRunner
 
-from services.copilot_server.metrics import EpisodeStats, MetricsLog
 from services.copilot_server.policy import LatentMLPModel, TeacherPolicy
+from services.copilot_server.training.metrics import EpisodeStats, MetricsLog
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from services.copilot_server.evaluate import EvalOptions, run_eval
+from services.copilot_server.training.evaluate import EvalOptions, run_eval
 
 
 def test_an_objects_figures_do_not_depend_on_the_objects_evaluated_before_it(ckpt_root: Path) -> None:

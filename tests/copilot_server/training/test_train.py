@@ -10,7 +10,7 @@ import torch
 from safetensors.torch import load_file
 
 from services.copilot_server.engine import CopilotEngine
-from services.copilot_server.train import TrainOptions, run
+from services.copilot_server.training.train import TrainOptions, run
 
 
 def test_tiny_run_exports_resumes_and_logs_reward_terms(tmp_path: Path) -> None:
@@ -83,10 +83,10 @@ def test_warm_start_loads_the_exported_actor_and_warms_the_critic_first(tmp_path
 
 def test_distillation_trains_the_head_only_when_asked(tmp_path: Path) -> None:
     """Default: only ``adapt`` learns (the head is the teacher's). ``train_head``: the head learns as well."""
-    from services.copilot_server.envs import make_env
-    from services.copilot_server.metrics import MetricsLog
-    from services.copilot_server.student import StudentConfig, StudentTrainer
-    from services.copilot_server.teacher import TeacherConfig, TeacherTrainer
+    from services.copilot_server.training.envs import make_env
+    from services.copilot_server.training.metrics import MetricsLog
+    from services.copilot_server.training.student import StudentConfig, StudentTrainer
+    from services.copilot_server.training.teacher import TeacherConfig, TeacherTrainer
 
     torch.manual_seed(0)
     env, _ = make_env("rotate", "tennis", 4, 1, 0)
@@ -107,7 +107,7 @@ def test_distillation_trains_the_head_only_when_asked(tmp_path: Path) -> None:
 
 def test_student_rl_starts_from_the_distilled_student_and_exports_a_student(tmp_path: Path) -> None:
     """PPO on the student's own observations: critic-only iterations leave it bit for bit, then it learns."""
-    from services.copilot_server.teacher import TeacherConfig
+    from services.copilot_server.training.teacher import TeacherConfig
 
     per_iter = 24 * 4
     base = TrainOptions(skill="rotate", objects="tennis", teacher_steps=per_iter, student_steps=16 * 4, num_envs=4)
