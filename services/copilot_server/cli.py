@@ -171,30 +171,32 @@ def evaluate(
 
 @serve_app.command("copilot")
 def serve(
-    host: str = typer.Option("0.0.0.0"),
-    port: int = typer.Option(50061),
-    metrics_port: int = typer.Option(None, help="Prometheus HTTP port (off by default)"),
-    checkpoints: Path = typer.Option(None, help="checkpoint root (default: the shipped ones)"),
-    skills: str = typer.Option("", help="comma-separated subset of skills to serve"),
-    grace_s: float = typer.Option(5.0, help="SIGTERM grace period"),
+    host: str | None = typer.Option(None, help="bind address (default 0.0.0.0)"),
+    port: int | None = typer.Option(None, help="gRPC port (default 50061)"),
+    metrics_port: int | None = typer.Option(None, help="Prometheus HTTP port (off by default)"),
+    checkpoints: Path | None = typer.Option(None, help="checkpoint root (default: the shipped ones)"),
+    skills: str | None = typer.Option(None, help="comma-separated subset of skills to serve (default: all)"),
+    grace_s: float | None = typer.Option(None, help="SIGTERM grace period (default 5 s)"),
 ) -> None:
-    """Serve until SIGTERM; the bearer token, when wanted, comes from ``DEXMODE_COPILOT_TOKEN``."""
+    """Serve until SIGTERM; settings not given as flags come from ``DEXMODE_COPILOT_<FIELD>``, then ``.env``.
+
+    The bearer token, when wanted, comes from ``DEXMODE_COPILOT_TOKEN``.
+    """
     import asyncio
 
+    from services.common.errors import DexmodeError
     from services.common.grpc_server import configure_json_logging
     from services.copilot_server.server import ServeOptions
     from services.copilot_server.server import serve as serve_forever
 
     configure_json_logging("copilot_server")
-    opts = ServeOptions(
-        host=host,
-        port=port,
-        token=os.environ.get("DEXMODE_COPILOT_TOKEN") or None,
-        metrics_port=metrics_port,
-        grace_s=grace_s,
-        checkpoints=checkpoints,
-        skills=tuple(s for s in skills.split(",") if s) or None,
-    )
+    try:
+        opts = ServeOptions.load(
+            host=host, port=port, metrics_port=metrics_port, grace_s=grace_s, checkpoints=checkpoints, skills=skills
+        )
+    except DexmodeError as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(1) from None
     asyncio.run(serve_forever(opts))
 
 

@@ -9,13 +9,16 @@ NOT_SERVING, lets open calls finish, then stops with the grace period (``service
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Any
 
 import numpy as np
+import pydantic
+from pydantic_settings import NoDecode, SettingsConfigDict
 
 from services.common.grpc_server import GrpcServer, ServerOptions
 from services.common.proto_gen.dexmode.v1 import copilot_pb2_grpc
+from services.common.settings import EmptyIsNone, Settings
 from services.common.types import HandObservation
 from services.copilot_server.engine import CopilotEngine
 from services.copilot_server.servicer import CopilotServicer
@@ -24,17 +27,35 @@ SERVICE_NAME = "dexmode.v1.CopilotService"
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
-class ServeOptions:
-    """Copilot server settings; ``checkpoints`` None = the shipped ones, ``skills`` None = all of them."""
+class ServeOptions(Settings):
+    """Copilot server settings: flags (keywords), ``DEXMODE_COPILOT_<FIELD>``, ``.env``, defaults.
+
+    Attributes:
+        host: bind address.
+        port: gRPC port (0 = free port).
+        token: bearer token the server requires; None (or "") = no auth.
+        metrics_port: Prometheus HTTP port, None = off.
+        grace_s: seconds open calls get on SIGTERM.
+        checkpoints: checkpoint root; None = the shipped ones.
+        skills: the skills to serve (``DEXMODE_COPILOT_SKILLS=rotate,hold``); None (or empty) = all of them.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="DEXMODE_COPILOT_")
 
     host: str = "0.0.0.0"
     port: int = 50061
-    token: str | None = None
+    token: Annotated[str | None, EmptyIsNone] = None
     metrics_port: int | None = None
     grace_s: float = 5.0
     checkpoints: Path | None = None
-    skills: tuple[str, ...] | None = None
+    skills: Annotated[tuple[str, ...] | None, NoDecode] = None
+
+    @pydantic.field_validator("skills", mode="before")
+    @classmethod
+    def _comma_list(cls, value: Any) -> Any:
+        if isinstance(value, str):  # a flag or DEXMODE_COPILOT_SKILLS=rotate,hold
+            value = tuple(x.strip() for x in value.split(",") if x.strip())
+        return value or None
 
 
 def warm_up(engine: CopilotEngine) -> None:

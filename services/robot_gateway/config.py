@@ -7,14 +7,15 @@ own options are its own (``services.robot_gateway.backends.options``).
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Annotated, Any, Self
+from typing import Annotated, Any
 
 import pydantic
-from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+from pydantic_settings import NoDecode, SettingsConfigDict
 
 from services.common import embodiment as emb
 from services.common.errors import ValidationError
 from services.common.names import check_name
+from services.common.settings import Settings
 from services.common.skills import SKILL_NAMES
 from services.common.tasks import task_info
 from services.robot_gateway.arbiter import MODES
@@ -83,7 +84,7 @@ class EpisodeSpec:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-class GatewayConfig(BaseSettings):
+class GatewayConfig(Settings):
     """How one gateway runs: flags (keywords), then ``DEXMODE_ROBOT_<FIELD>`` variables, then ``.env``, then defaults.
 
     Attributes:
@@ -100,9 +101,7 @@ class GatewayConfig(BaseSettings):
         redis_url: episode log Redis (empty: ``REDIS_URL``, else the embedded store).
     """
 
-    model_config = SettingsConfigDict(
-        env_prefix="DEXMODE_ROBOT_", frozen=True, extra="ignore", env_file=".env", env_file_encoding="utf-8"
-    )
+    model_config = SettingsConfigDict(env_prefix="DEXMODE_ROBOT_", extra="ignore")  # frozen, .env: from Settings
 
     robot_id: str = "robot0"
     backend: str = "mujoco"
@@ -125,17 +124,3 @@ class GatewayConfig(BaseSettings):
         if isinstance(value, str):  # DEXMODE_ROBOT_LOG_CAMERAS=head_left,wrist_right
             return tuple(x.strip() for x in value.split(",") if x.strip())
         return value
-
-    @classmethod
-    def load(cls, **flags: Any) -> Self:
-        """Settings from flags (None = not given), env vars, ``.env`` and defaults.
-
-        Raises:
-            ValidationError: a value that does not parse, named by its env var (one line).
-        """
-        try:
-            return cls(**{k: v for k, v in flags.items() if v is not None})
-        except pydantic.ValidationError as err:
-            first = err.errors()[0]
-            name = str(first["loc"][0]) if first["loc"] else "?"
-            raise ValidationError(f"DEXMODE_ROBOT_{name.upper()}", first["msg"]) from None

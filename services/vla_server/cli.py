@@ -17,8 +17,6 @@ import typer
 app = typer.Typer(help="Serve MoDE-VLA over gRPC (and optionally openpi's websocket).", no_args_is_help=False)
 ping_app = typer.Typer(help="VLA client tools: ping, metadata.", no_args_is_help=True)
 
-TOKEN_ENV = "DEXMODE_VLA_TOKEN"
-
 
 class Device(StrEnum):
     cpu = "cpu"
@@ -50,25 +48,27 @@ def _setup_logging(level: str) -> None:
 
 @app.command("serve")
 def serve(
-    preset: Annotated[str, typer.Option(help="Model preset (paper, small, tiny) without --checkpoint.")] = "tiny",
-    checkpoint: Annotated[str, typer.Option(help="Checkpoint directory (safetensors + config.json).")] = "",
-    port: Annotated[int, typer.Option(help="gRPC port.")] = 50051,
-    host: Annotated[str, typer.Option(help="Bind address.")] = "0.0.0.0",
-    device: Annotated[Device, typer.Option(help="One engine per device.")] = Device.cpu,
-    dtype: Annotated[Dtype, typer.Option(help="auto: bfloat16 on CUDA, float32 on CPU.")] = Dtype.auto,
+    preset: Annotated[str | None, typer.Option(help="Preset without --checkpoint (paper, small, tiny).")] = None,
+    checkpoint: Annotated[str | None, typer.Option(help="Checkpoint directory (safetensors + config.json).")] = None,
+    port: Annotated[int | None, typer.Option(help="gRPC port (default 50051).")] = None,
+    host: Annotated[str | None, typer.Option(help="Bind address (default 0.0.0.0).")] = None,
+    device: Annotated[Device | None, typer.Option(help="One engine per device (default cpu).")] = None,
+    dtype: Annotated[Dtype | None, typer.Option(help="auto (default): bfloat16 on CUDA, float32 on CPU.")] = None,
     metrics_port: Annotated[int | None, typer.Option(help="Prometheus /metrics HTTP port (off when unset).")] = None,
     openpi_port: Annotated[int | None, typer.Option(help="openpi-compatible websocket port (off when unset).")] = None,
-    openpi_keymap: Annotated[str, typer.Option(help="openpi key map: aloha, dexmode, or a .json file.")] = "aloha",
-    max_batch: Annotated[int, typer.Option(help="Most requests per model call (1 = no batching).")] = 8,
-    max_queue_delay_ms: Annotated[float, typer.Option(help="Longest a batch waits for more requests.")] = 2.0,
-    resize: Annotated[Resize, typer.Option(help="exact: reject non-224² frames; pad: resize with pad.")] = Resize.exact,
+    openpi_keymap: Annotated[str | None, typer.Option(help="openpi key map: aloha, dexmode, or a .json file.")] = None,
+    max_batch: Annotated[int | None, typer.Option(help="Most requests per model call (1 = no batching; 8).")] = None,
+    max_queue_delay_ms: Annotated[float | None, typer.Option(help="Longest a batch waits for more (2.0 ms).")] = None,
+    resize: Annotated[Resize | None, typer.Option(help="exact (default): reject non-224² frames; pad: resize.")] = None,
     threads: Annotated[int, typer.Option(help="torch intra-op threads (0 = torch default).")] = 0,
-    grace: Annotated[float, typer.Option(help="Seconds in-flight calls get on shutdown.")] = 10.0,
+    grace: Annotated[float | None, typer.Option(help="Seconds in-flight calls get on shutdown (default 10).")] = None,
     log_level: Annotated[str, typer.Option(help="Log level.")] = "info",
 ) -> None:
     """Serve MoDE-VLA: health SERVING once the model is warm; SIGTERM drains, then stops.
 
-    The auth token, when wanted, comes from $DEXMODE_VLA_TOKEN (gRPC 'authorization: Bearer', openpi 'Api-Key').
+    Settings not given as flags come from ``DEXMODE_VLA_<FIELD>`` (``DEXMODE_VLA_ENGINE__MAX_BATCH`` for the
+    engine's), then ``.env``. The auth token, when wanted, comes from $DEXMODE_VLA_TOKEN (gRPC 'authorization:
+    Bearer', openpi 'Api-Key').
     """
     _setup_logging(log_level)
     import asyncio
@@ -76,26 +76,25 @@ def serve(
     import torch
 
     from services.common.errors import DexmodeError
-    from services.vla_server.engine import EngineConfig
     from services.vla_server.server import VlaServer, VlaServerConfig
 
     if threads > 0:
         torch.set_num_threads(threads)
-    config = VlaServerConfig(
-        preset=preset,
-        checkpoint=checkpoint or None,
-        device=device.value,
-        dtype=dtype.value,
-        host=host,
-        port=port,
-        metrics_port=metrics_port,
-        openpi_port=openpi_port,
-        openpi_keymap=openpi_keymap,
-        engine=EngineConfig(max_batch=max_batch, max_queue_delay_ms=max_queue_delay_ms, resize=resize.value),
-        token=os.environ.get(TOKEN_ENV) or None,
-        grace_s=grace,
-    )
+    engine = {"max_batch": max_batch, "max_queue_delay_ms": max_queue_delay_ms, "resize": resize and resize.value}
     try:
+        config = VlaServerConfig.load(
+            preset=preset,
+            checkpoint=checkpoint,
+            device=device and device.value,
+            dtype=dtype and dtype.value,
+            host=host,
+            port=port,
+            metrics_port=metrics_port,
+            openpi_port=openpi_port,
+            openpi_keymap=openpi_keymap,
+            engine={k: v for k, v in engine.items() if v is not None} or None,  # merges over DEXMODE_VLA_ENGINE__*
+            grace_s=grace,
+        )
         asyncio.run(VlaServer(config).serve_forever())
     except (DexmodeError, OSError, ValueError) as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)

@@ -12,11 +12,14 @@ import concurrent.futures
 import logging
 import threading
 from collections.abc import Callable, Coroutine
-from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
+
+import pydantic
+from pydantic_settings import SettingsConfigDict
 
 from services.common.grpc_server import GrpcServer, ServerOptions
 from services.common.proto_gen.dexmode.v1 import vla_pb2_grpc
+from services.common.settings import EmptyIsNone, Settings
 from services.vla_server.engine import EngineConfig, VlaEngine
 from services.vla_server.openpi import OpenpiServer, get_keymap
 from services.vla_server.servicer import DEFAULT_MAX_REQUEST_BYTES, VlaServicer
@@ -27,22 +30,30 @@ SERVICE_NAME = "dexmode.v1.VlaService"
 T = TypeVar("T")
 
 
-@dataclass(frozen=True)
-class VlaServerConfig:
-    """Everything ``dexmode serve vla`` takes.
+class VlaServerConfig(Settings):
+    """Everything ``dexmode serve vla`` takes: flags (keywords), ``DEXMODE_VLA_<FIELD>``, ``.env``, defaults.
+
+    Engine fields nest with ``__`` (``DEXMODE_VLA_ENGINE__MAX_BATCH=16``); an ``engine`` given as a keyword
+    replaces them all, a dict of some of its fields merges over the environment's.
 
     Attributes:
         preset: model preset when no checkpoint is given (seeded random weights).
         checkpoint: checkpoint directory (safetensors + JSON config); "" or None = none.
         device: ``cpu`` or ``cuda[:n]``; one engine per device.
         dtype: ``auto`` (bf16 on CUDA, fp32 on CPU), ``float32``, ``bfloat16``, ``float16``.
+        host: bind address.
         port: gRPC port (0 = free port).
         metrics_port: Prometheus HTTP port, None = off.
         openpi_port: openpi websocket port, None = off.
         openpi_keymap: a name in ``openpi.KEYMAPS`` or a JSON file.
-        token: auth token for gRPC (``Bearer``) and openpi (``Api-Key``); None = no auth.
+        engine: how the engine batches and what it accepts.
+        token: auth token for gRPC (``Bearer``) and openpi (``Api-Key``); None (or "") = no auth.
+        grace_s: seconds in-flight calls get on shutdown.
+        drain_s: pause after turning NOT_SERVING so load balancers stop routing before new calls are refused.
         max_request_bytes: larger Infer requests are INVALID_ARGUMENT.
     """
+
+    model_config = SettingsConfigDict(env_prefix="DEXMODE_VLA_", env_nested_delimiter="__")
 
     preset: str = "tiny"
     checkpoint: str | None = None
@@ -53,8 +64,8 @@ class VlaServerConfig:
     metrics_port: int | None = None
     openpi_port: int | None = None
     openpi_keymap: str = "aloha"
-    engine: EngineConfig = field(default_factory=EngineConfig)
-    token: str | None = None
+    engine: EngineConfig = pydantic.Field(default_factory=EngineConfig)
+    token: Annotated[str | None, EmptyIsNone] = None
     grace_s: float = 10.0
     drain_s: float = 0.0
     max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES

@@ -10,15 +10,13 @@ from __future__ import annotations
 from typing import Any, Literal, Self
 
 import pydantic
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
 
-from services.common.errors import ValidationError
+from services.common.settings import Settings
 
 
-class BackendOptions(BaseSettings):
+class BackendOptions(Settings):
     """Base of every backend's options; a subclass sets ``model_config``'s ``env_prefix``."""
-
-    model_config = SettingsConfigDict(frozen=True, extra="forbid", env_file=".env", env_file_encoding="utf-8")
 
     @classmethod
     def load(cls, **flags: Any) -> Self:
@@ -27,14 +25,7 @@ class BackendOptions(BaseSettings):
         Raises:
             ValidationError: a value that does not parse, named by its env var (one line).
         """
-        given = {k: v for k, v in flags.items() if v is not None and k in cls.model_fields}
-        try:
-            return cls(**given)
-        except pydantic.ValidationError as err:
-            first = err.errors()[0]
-            name = str(first["loc"][0]) if first["loc"] else "?"
-            prefix = str(cls.model_config.get("env_prefix", ""))
-            raise ValidationError(f"{prefix}{name.upper()}", first["msg"]) from None
+        return super().load(**{k: v for k, v in flags.items() if k in cls.model_fields})
 
     def kwargs(self) -> dict[str, Any]:
         """The backend constructor's keyword options."""
