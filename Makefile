@@ -24,12 +24,18 @@ $(STAMP): pyproject.toml $(LOCK)
 	$(PY) -m pip check
 	@touch $@
 
-# Re-resolve every pin from pyproject.toml's ranges (tests/roof/test_lock.py fails while the two disagree).
+# Re-resolve every pin from pyproject.toml's ranges (tests/roof/test_lock.py fails while they disagree): the
+# development lock, then one per image (the VLA's with torch's CUDA build from the package index alone).
+COMPILE = $(PY) -m piptools compile --quiet --generate-hashes --allow-unsafe --strip-extras --no-emit-index-url \
+  --no-emit-find-links
 lock:
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@$(PY) -m piptools --version >/dev/null 2>&1 || $(PY) -m pip install -q pip-tools
-	$(PY) -m piptools compile --quiet --generate-hashes --allow-unsafe --strip-extras --no-emit-index-url \
-	  --no-emit-find-links $(LOCK_EXTRAS) -o $(LOCK) pyproject.toml requirements/torch-cpu.in
+	$(COMPILE) $(LOCK_EXTRAS) -o $(LOCK) pyproject.toml requirements/torch-cpu.in
+	$(COMPILE) --extra gateway -o requirements/gateway.lock pyproject.toml
+	$(COMPILE) --extra copilot -o requirements/copilot.lock pyproject.toml requirements/torch-cpu.in
+	PIP_CONFIG_FILE=/dev/null PIP_FIND_LINKS= $(COMPILE) --extra vla -o requirements/vla-cuda.lock \
+	  pyproject.toml requirements/torch-cuda.in
 
 proto: install
 	scripts/gen_proto.sh

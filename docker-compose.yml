@@ -1,17 +1,23 @@
 # DexMoDE deployment: the single source of truth for what runs (DESIGN §9).
-# `docker compose up` runs it in containers; `dexmode up` runs the same commands as local processes
-# (other services' host names resolve to 127.0.0.1 there, and `redis` is embedded when REDIS_URL is unset).
+# `docker compose up` runs it in containers on any host (the VLA on the CPU); add `-f docker-compose.gpu.yml`
+# for GPU VLA servers. `dexmode up` runs the same commands as local processes (other services' host names
+# resolve to 127.0.0.1 there, and `redis` is the embedded store when REDIS_URL is unset).
+# Containers need REDIS_PASSWORD (in the environment or .env); tokens are optional (unset: no auth).
 
 x-common-env: &common-env
-  REDIS_URL: ${REDIS_URL:-redis://redis:6379/0}
+  REDIS_URL: ${REDIS_URL:-redis://:${REDIS_PASSWORD:-}@redis:6379/0}
   DEXMODE_LOG_FORMAT: ${DEXMODE_LOG_FORMAT:-json}
   OMP_NUM_THREADS: ${OMP_NUM_THREADS:-1}
 
 services:
   redis:
     image: redis:7.2-alpine
-    command: ["redis-server", "--save", "", "--appendonly", "yes", "--port", "6379"]
-    ports: ["6379:6379"]
+    # Not published: only the services reach it, with the password; the AOF lives in a named volume.
+    command: ["redis-server", "--save", "", "--appendonly", "yes", "--port", "6379", "--dir", "/data",
+              "--requirepass", "${REDIS_PASSWORD:?set REDIS_PASSWORD (environment or .env)}"]
+    environment:
+      REDISCLI_AUTH: ${REDIS_PASSWORD:-}
+    volumes: ["redis-data:/data"]
     healthcheck:
       test: ["CMD", "redis-cli", "-p", "6379", "ping"]
       interval: 2s
@@ -22,18 +28,12 @@ services:
     build: { context: ., dockerfile: docker/vla_server.Dockerfile }
     image: dexmode/vla_server:latest
     command: ["dexmode", "serve", "vla", "--preset", "${VLA_PRESET:-tiny}", "--checkpoint", "${VLA_CHECKPOINT:-services/vla_server/checkpoints/demo_tiny}",
-              "--port", "50051", "--metrics-port", "9101", "--device", "${VLA_DEVICE:-cpu}", "--threads", "1"]
+              "--port", "50051", "--metrics-port", "9101", "--threads", "1"]
     environment:
       <<: *common-env
+      DEXMODE_VLA_DEVICE: ${VLA_DEVICE:-cpu}
       DEXMODE_VLA_TOKEN: ${DEXMODE_VLA_TOKEN:-}
     expose: ["50051", "9101"]
-    deploy:
-      resources:
-        reservations:
-          devices:
-            - driver: nvidia
-              count: 1
-              capabilities: [gpu]
     healthcheck:
       test: ["CMD", "dexmode", "health", "grpc", "127.0.0.1:50051"]
       interval: 2s
@@ -47,6 +47,7 @@ services:
     command: ["dexmode", "serve", "copilot", "--port", "50061", "--metrics-port", "9102"]
     environment:
       <<: *common-env
+      DEXMODE_COPILOT_TOKEN: ${DEXMODE_COPILOT_TOKEN:-}
     expose: ["50061", "9102"]
     healthcheck:
       test: ["CMD", "dexmode", "health", "grpc", "127.0.0.1:50061"]
@@ -63,7 +64,12 @@ services:
     environment:
       <<: *common-env
       MUJOCO_GL: egl
-    ports: ["8080:8080", "50071:50071"]
+      # its own REST/Teleop token, and the servers' tokens (it is their client)
+      DEXMODE_ROBOT_TOKEN: ${DEXMODE_ROBOT_TOKEN:-}
+      DEXMODE_VLA_TOKEN: ${DEXMODE_VLA_TOKEN:-}
+      DEXMODE_COPILOT_TOKEN: ${DEXMODE_COPILOT_TOKEN:-}
+    # published on the host's loopback only (DEXMODE_BIND=0.0.0.0 to serve a lab network)
+    ports: ["${DEXMODE_BIND:-127.0.0.1}:8080:8080", "${DEXMODE_BIND:-127.0.0.1}:50071:50071"]
     depends_on:
       redis: { condition: service_healthy }
       vla_server: { condition: service_healthy }
@@ -73,3 +79,6 @@ services:
       interval: 2s
       timeout: 5s
       retries: 60
+
+volumes:
+  redis-data:

@@ -12,7 +12,8 @@ from typing import Any
 import yaml
 
 COMPOSE_FILE = Path(__file__).resolve().parent.parent / "docker-compose.yml"
-_VAR = re.compile(r"\$\{(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?::?-(?P<default>[^}]*))?\}")
+# ${VAR}, ${VAR-default}, ${VAR:-default}, ${VAR:?message}; innermost first, so defaults may nest
+_VAR = re.compile(r"\$\{(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?:(?P<op>:?-|:\?)(?P<arg>[^${}]*))?\}")
 
 
 @dataclass(frozen=True)
@@ -44,9 +45,27 @@ class ServiceSpec:
         return self.image.startswith("redis")
 
 
-def interpolate(text: str, env: Mapping[str, str]) -> str:
-    """Compose-style ``${VAR}``/``${VAR:-default}`` interpolation."""
-    return _VAR.sub(lambda m: env.get(m["name"]) or (m["default"] or ""), text)
+def interpolate(text: str, env: Mapping[str, str], strict: bool = True) -> str:
+    """Compose-style interpolation: ``${VAR}``, ``${VAR:-default}`` (defaults may nest), ``${VAR:?message}``.
+
+    Raises:
+        ValueError: a ``${VAR:?message}`` whose variable is unset or empty (``strict``; else it is empty).
+    """
+
+    def one(m: re.Match[str]) -> str:
+        value = env.get(m["name"]) or ""
+        if m["op"] == ":?" and not value and strict:
+            raise ValueError(f"{m['name']}: {m['arg'] or 'required'}")
+        return value or (m["arg"] or "" if m["op"] in ("-", ":-") else "")
+
+    while True:  # innermost ${...} first; a substituted value is not interpolated again
+        parts, last, changed = [], 0, False
+        for m in _VAR.finditer(text):
+            parts += [text[last : m.start()], one(m).replace("$", "\x00")]
+            last, changed = m.end(), True
+        text = "".join(parts) + text[last:]
+        if not changed:
+            return text.replace("\x00", "$")
 
 
 def _duration(value: str | int | float | None, default: float) -> float:
@@ -72,7 +91,7 @@ def read_env_file(path: Path, required: bool = True) -> dict[str, str]:
     return {k: v for k, v in dotenv_values(path).items() if v is not None}
 
 
-def _environment(svc: Mapping[str, Any], env: Mapping[str, str], base: Path) -> dict[str, str]:
+def _environment(svc: Mapping[str, Any], env: Mapping[str, str], base: Path, strict: bool = True) -> dict[str, str]:
     """A service's environment as compose builds it: its ``env_file`` s in order, then ``environment``.
 
     ``environment`` may be a mapping or a list of ``KEY=VALUE``; a bare ``KEY`` takes the caller's value.
@@ -92,7 +111,7 @@ def _environment(svc: Mapping[str, Any], env: Mapping[str, str], base: Path) -> 
             elif key in env:
                 pairs.append((key, env[key]))
         raw = dict(pairs)
-    out.update({k: interpolate(str(v), env) for k, v in raw.items() if v is not None})
+    out.update({k: interpolate(str(v), env, strict) for k, v in raw.items() if v is not None})
     return out
 
 
@@ -108,22 +127,24 @@ def load_compose(path: Path = COMPOSE_FILE, env: Mapping[str, str] | None = None
         cmd = svc.get("command", [])
         if isinstance(cmd, str):
             cmd = cmd.split()
-        environment = _environment(svc, env, path.parent)
         deps = svc.get("depends_on") or []
         hc = svc.get("healthcheck") or {}
         test = list(hc.get("test") or [])
         if test and test[0] in ("CMD", "CMD-SHELL"):
             test = test[1:] if test[0] == "CMD" else ["sh", "-c", " ".join(test[1:])]
+        image = str(svc.get("image", ""))
+        strict = not image.startswith("redis")  # a redis image is the embedded store locally: never run
+        environment = _environment(svc, env, path.parent, strict)
         specs[name] = ServiceSpec(
             name=name,
-            command=tuple(interpolate(str(c), env) for c in cmd),
+            command=tuple(interpolate(str(c), env, strict) for c in cmd),
             environment=environment,
             depends_on=tuple(deps if isinstance(deps, list) else deps.keys()),
             healthcheck=tuple(interpolate(str(t), env) for t in test),
             interval_s=_duration(hc.get("interval"), 2.0),
             retries=int(hc.get("retries", 30)),
             start_period_s=_duration(hc.get("start_period"), 0.0),
-            image=str(svc.get("image", "")),
+            image=image,
         )
     return specs
 

@@ -18,7 +18,8 @@ import pytest
 
 _SANDBOX = tempfile.mkdtemp(prefix="dexmode-tests-")
 atexit.register(shutil.rmtree, _SANDBOX, ignore_errors=True)
-os.environ.pop("REDIS_URL", None)
+for _var in ("REDIS_URL", "DEXMODE_VLA_TOKEN", "DEXMODE_COPILOT_TOKEN"):  # tests set these where they mean to
+    os.environ.pop(_var, None)
 os.environ["DEXMODE_DATA_DIR"] = os.path.join(_SANDBOX, "data")
 os.environ["DEXMODE_SPILL_DIR"] = os.path.join(_SANDBOX, "spill")
 

@@ -5,6 +5,7 @@ No logic lives here; every route is one call into :class:`GatewayCore`.
 
 from __future__ import annotations
 
+import hmac
 from typing import Any, Literal
 
 from fastapi import FastAPI, Request
@@ -84,10 +85,31 @@ def _install_errors(app: FastAPI) -> None:
         return problem(exc.status_code, "HTTP error", str(exc.detail))
 
 
-def create_app(core: GatewayCore) -> FastAPI:
-    """The REST app over ``core``."""
+OPEN_PATHS = frozenset({"/healthz", "/readyz"})
+"""Probes answer without the token (orchestrators call them); everything else needs it when one is set."""
+
+
+def _install_auth(app: FastAPI, token: str) -> None:
+    expected = f"Bearer {token}".encode()
+
+    @app.middleware("http")
+    async def _bearer(request: Request, call_next: Any) -> Any:
+        if request.url.path in OPEN_PATHS:
+            return await call_next(request)
+        given = request.headers.get("authorization", "").encode()
+        if not hmac.compare_digest(given, expected):
+            reply = problem(401, "Unauthorized", "missing or wrong bearer token (authorization: Bearer <token>)")
+            reply.headers["WWW-Authenticate"] = "Bearer"
+            return reply
+        return await call_next(request)
+
+
+def create_app(core: GatewayCore, token: str | None = None) -> FastAPI:
+    """The REST app over ``core``; with ``token``, every route but the probes needs ``authorization: Bearer``."""
     app = FastAPI(title="DexMoDE robot gateway", version="1", description="Episode control (DESIGN §4).")
     _install_errors(app)
+    if token:
+        _install_auth(app, token)
 
     @app.post("/v1/episodes", status_code=201)
     def create_episode(body: EpisodeCreate) -> dict[str, Any]:

@@ -15,7 +15,7 @@ from pydantic_settings import NoDecode, SettingsConfigDict
 from services.common import embodiment as emb
 from services.common.errors import ValidationError
 from services.common.names import check_name
-from services.common.settings import Settings
+from services.common.settings import EmptyIsNone, Settings
 from services.common.skills import SKILL_NAMES
 from services.common.tasks import task_info
 from services.robot_gateway.arbiter import MODES
@@ -99,6 +99,7 @@ class GatewayConfig(Settings):
         teleop_timeout_s: operator targets older than this are not used (hold).
         lockstep_latency_ticks: in lockstep, a fixed chunk latency (ticks) instead of the measured one.
         redis_url: episode log Redis (empty: ``REDIS_URL``, else the embedded store).
+        token: when set (``DEXMODE_ROBOT_TOKEN``), REST (but the probes) and Teleop need ``Bearer <token>``.
     """
 
     model_config = SettingsConfigDict(env_prefix="DEXMODE_ROBOT_", extra="ignore")  # frozen, .env: from Settings
@@ -117,6 +118,7 @@ class GatewayConfig(Settings):
     teleop_timeout_s: float = 0.25
     lockstep_latency_ticks: int | None = None
     redis_url: str = ""
+    token: Annotated[str | None, EmptyIsNone] = pydantic.Field(default=None, repr=False)
 
     @pydantic.field_validator("log_cameras", mode="before")
     @classmethod

@@ -93,9 +93,9 @@ def serve(
     gw = teleop = None
     try:
         gw = build_gateway(cfg, options)
-        teleop = start_grpc(gw.core, grpc_port, host, grace_s=grace_s)  # no token: Teleop is open, as REST is
+        teleop = start_grpc(gw.core, grpc_port, host, token=cfg.token, grace_s=grace_s)
         log.info("robot gateway %s: REST :%d, gRPC :%d, backend %s", cfg.robot_id, port, teleop.port, cfg.backend)
-        uvicorn.run(create_app(gw.core), host=host, port=port, log_level="warning", access_log=False)
+        uvicorn.run(create_app(gw.core, cfg.token), host=host, port=port, log_level="warning", access_log=False)
     except SystemExit:
         pass
     finally:  # NOT_SERVING, stop the episode (its last tick logged), disconnect, then stop gRPC with grace

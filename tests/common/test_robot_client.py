@@ -9,7 +9,7 @@ import pytest
 
 from services.common import embodiment as emb
 from services.common.clients.robot import RobotGatewayClient
-from services.common.errors import ConflictError, NotFoundError, UnavailableError, ValidationError
+from services.common.errors import ConflictError, DexmodeError, NotFoundError, UnavailableError, ValidationError
 from services.common.net import free_port
 from services.common.teleop import Pedals, TeleopCommand, TeleopTargets
 from tests.robot_gateway import procs
@@ -107,3 +107,28 @@ def test_refused_teleop_command_ends_the_stream_with_a_validation_error(gateway:
             stream.recv(timeout=1)
     with pytest.raises(ValidationError):
         stream.send(TeleopCommand(seq=2))
+
+
+def test_a_gateway_with_a_token_refuses_rest_and_teleop_without_it(tmp_path, redis_url, monkeypatch) -> None:
+    port, grpc_port = free_port(), free_port()
+    proc = procs.null_gateway(port, grpc_port, redis_url, tmp_path, token="s3cret").start()
+    try:
+        procs.wait_http_ready(f"http://127.0.0.1:{port}/readyz", proc)  # the probes stay open
+        with RobotGatewayClient(f"http://127.0.0.1:{port}", f"127.0.0.1:{grpc_port}", token="") as anonymous:
+            with pytest.raises(DexmodeError, match="answered 401"):
+                anonymous.list_episodes()
+            with (
+                pytest.raises(Exception, match="UNAUTHENTICATED|nauthenticated"),
+                anonymous.teleop(timeout=5) as stream,
+            ):
+                stream.recv(timeout=5)
+        monkeypatch.setenv("DEXMODE_ROBOT_TOKEN", "s3cret")  # the client reads the gateway's variable
+        with RobotGatewayClient(f"http://127.0.0.1:{port}", f"127.0.0.1:{grpc_port}") as client:
+            assert client.list_episodes() == []
+            eid = client.create_episode({"task": "idle", "mode": "teleop", "max_steps": 100_000})["id"]
+            with client.teleop(timeout=5) as stream:
+                stream.send(TeleopCommand(seq=1, targets=TeleopTargets(), pedals=Pedals()))
+                assert stream.recv(timeout=5).acked_seq >= 0
+            client.stop_episode(eid)
+    finally:
+        proc.stop()

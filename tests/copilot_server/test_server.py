@@ -171,3 +171,17 @@ def test_cli_serve_ping_and_sigterm(ckpt_root: Path) -> None:
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_a_token_server_refuses_anonymous_calls_and_clients_send_the_env_token(ckpt_root: Path, monkeypatch) -> None:
+    from services.common.errors import DexmodeError
+
+    srv = LoopbackServer(ckpt_root, token="s3cret")
+    try:
+        with CopilotClient(srv.target, token="") as anonymous, pytest.raises(DexmodeError, match="UNAUTHENTICATED"):
+            anonymous.list_skills()
+        monkeypatch.setenv("DEXMODE_COPILOT_TOKEN", "s3cret")  # what compose gives the robot gateway
+        with CopilotClient(srv.target) as c:
+            assert {s.name for s in c.list_skills()}
+    finally:
+        srv.stop()

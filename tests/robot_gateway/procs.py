@@ -24,14 +24,15 @@ def _env() -> dict[str, str]:
 class Proc:
     """A child process with its log file; ``kill9`` and ``stop`` end it (and only it)."""
 
-    def __init__(self, name: str, cmd: list[str], log_dir: Path) -> None:
-        self.name, self.cmd = name, cmd
+    def __init__(self, name: str, cmd: list[str], log_dir: Path, env: dict[str, str] | None = None) -> None:
+        self.name, self.cmd, self.extra_env = name, cmd, env or {}
         self.log_path = log_dir / f"{name}.log"
         self.proc: subprocess.Popen[bytes] | None = None
 
     def start(self) -> Proc:
         log = open(self.log_path, "ab")  # noqa: SIM115  (closed with the process)
-        self.proc = subprocess.Popen(self.cmd, cwd=ROOT, env=_env(), stdout=log, stderr=subprocess.STDOUT)
+        env = {**_env(), **self.extra_env}
+        self.proc = subprocess.Popen(self.cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
         return self
 
     def alive(self) -> bool:
@@ -102,8 +103,9 @@ def gateway(port: int, grpc_port: int, driver: str, vla: str, copilot: str, redi
     return Proc("gateway", cmd, log_dir)
 
 
-def null_gateway(port: int, grpc_port: int, redis_url: str, log_dir: Path) -> Proc:
-    """A gateway over the null backend (no sim, no servers): REST on ``port``, Teleop gRPC on ``grpc_port``."""
+def null_gateway(port: int, grpc_port: int, redis_url: str, log_dir: Path, token: str | None = None) -> Proc:
+    """A gateway over the null backend (no sim, no servers): REST on ``port``, Teleop gRPC on ``grpc_port``;
+    ``token`` sets ``DEXMODE_ROBOT_TOKEN``."""
     cmd = [*DEXMODE, "serve", "robot", "--backend", "null", "--port", str(port), "--grpc-port", str(grpc_port),
            "--host", "127.0.0.1", "--vla-target", "", "--copilot-target", "", "--redis-url", redis_url]  # fmt: skip
-    return Proc("gateway", cmd, log_dir)
+    return Proc("gateway", cmd, log_dir, {"DEXMODE_ROBOT_TOKEN": token} if token else None)

@@ -86,3 +86,24 @@ def test_malformed_json_unknown_ids_and_routes(client: TestClient) -> None:
     assert client.get("/v1/estop").status_code == 405
     assert client.get("/healthz").json() == {"status": "ok"}
     assert client.get("/readyz").status_code == 200
+
+
+def test_with_a_token_every_route_but_the_probes_answers_401_without_it() -> None:
+    core = GatewayCore(GatewayConfig(backend="null"), make_backend("null", clock="realtime"))
+    core.start()
+    try:
+        with TestClient(create_app(core, token="s3cret")) as c:
+            app_routes = {(m, r.path) for r in c.app.routes for m in getattr(r, "methods", ()) or ()}
+            guarded = sorted((m, p) for m, p in app_routes if p not in ("/healthz", "/readyz") and m != "HEAD")
+            assert ("POST", "/v1/episodes") in guarded and ("POST", "/v1/estop/reset") in guarded
+            for method, path in guarded:
+                r = c.request(method, path.replace("{episode_id}", "nope"))
+                assert r.status_code == 401, (method, path, r.status_code)
+                assert r.headers["www-authenticate"] == "Bearer" and r.json()["status"] == 401
+            assert c.get("/healthz").status_code == 200 and c.get("/readyz").status_code in (200, 503)
+            wrong = c.get("/v1/episodes", headers={"authorization": "Bearer guess"})
+            assert wrong.status_code == 401
+            ok = c.post("/v1/estop", json={"reason": "t"}, headers={"authorization": "Bearer s3cret"})
+            assert ok.status_code == 200, ok.text
+    finally:
+        core.shutdown()

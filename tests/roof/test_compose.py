@@ -1,11 +1,14 @@
 """Static checks of docker-compose.yml (no Docker engine here) and of its link to `dexmode up`."""
 
+import os
 import shutil
 import subprocess
 
 import pytest
 
 from dexmode.compose import COMPOSE_FILE, dependency_order, interpolate, load_compose, localize
+
+GPU_FILE = COMPOSE_FILE.with_name("docker-compose.gpu.yml")
 
 
 def test_compose_parses_and_orders_dependencies():
@@ -27,12 +30,14 @@ def test_gateway_dials_servers_with_dns_round_robin_targets():
     assert cmd[cmd.index("--copilot-target") + 1] == "dns:///copilot_server:50061"
 
 
-def test_vla_server_reserves_a_gpu_and_scales():
+def test_the_default_runs_anywhere_and_the_gpu_override_reserves_one_gpu_per_vla_server():
     import yaml
 
-    doc = yaml.safe_load(COMPOSE_FILE.read_text())
-    vla = doc["services"]["vla_server"]
-    assert vla["deploy"]["resources"]["reservations"]["devices"][0]["capabilities"] == ["gpu"]
+    vla = yaml.safe_load(COMPOSE_FILE.read_text())["services"]["vla_server"]
+    assert "deploy" not in vla and vla["environment"]["DEXMODE_VLA_DEVICE"] == "${VLA_DEVICE:-cpu}"
+    gpu = yaml.safe_load(GPU_FILE.read_text())["services"]["vla_server"]
+    assert gpu["deploy"]["resources"]["reservations"]["devices"][0]["capabilities"] == ["gpu"]
+    assert gpu["environment"]["DEXMODE_VLA_DEVICE"] == "cuda"
     # --scale needs no fixed host port and no container_name.
     assert "ports" not in vla and "container_name" not in vla
 
@@ -67,8 +72,14 @@ def test_interpolation_and_localisation():
 
 
 @pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose (Debian package) not installed")
-def test_docker_compose_config_validates():
-    subprocess.run(["docker-compose", "-f", str(COMPOSE_FILE), "config", "-q"], check=True)
+@pytest.mark.parametrize("files", [[COMPOSE_FILE], [COMPOSE_FILE, GPU_FILE]], ids=["default", "gpu"])
+def test_docker_compose_config_validates(files):
+    args = [a for f in files for a in ("-f", str(f))]
+    env = {**os.environ, "REDIS_PASSWORD": "test-only"}
+    subprocess.run(["docker-compose", *args, "config", "-q"], check=True, env=env)
+    unset = {k: v for k, v in env.items() if k != "REDIS_PASSWORD"}
+    res = subprocess.run(["docker-compose", *args, "config", "-q"], env=unset, capture_output=True, text=True)
+    assert res.returncode != 0 and "REDIS_PASSWORD" in res.stderr  # containers refuse to start without one
 
 
 def test_every_built_service_has_its_dockerfile():
@@ -100,3 +111,31 @@ def test_env_file_list_environment_and_dotenv_interpolation(tmp_path):
     (tmp_path / "docker-compose.yml").write_text("services:\n  web:\n    command: [x]\n    env_file: nope.env\n")
     with pytest.raises(ValueError, match="nope.env not found"):
         load_compose(tmp_path / "docker-compose.yml", env={})
+
+
+def test_nested_defaults_and_required_variables():
+    assert interpolate("redis://:${PW:-}@redis:6379/0", {}) == "redis://:@redis:6379/0"
+    assert interpolate("${URL:-redis://:${PW:-x}@h}", {"PW": "s"}) == "redis://:s@h"
+    assert interpolate("${URL:-redis://:${PW:-x}@h}", {"URL": "redis://e:1/0"}) == "redis://e:1/0"
+    assert interpolate("${A}", {"A": "${B}"}, strict=True) == "${B}"  # a value is not interpolated again
+    with pytest.raises(ValueError, match="PW: set it"):
+        interpolate("--requirepass ${PW:?set it}", {})
+    assert interpolate("--requirepass ${PW:?set it}", {}, strict=False) == "--requirepass "
+
+
+def test_containers_get_a_redis_password_and_every_token_reaches_its_service():
+    import yaml
+
+    doc = yaml.safe_load(COMPOSE_FILE.read_text())
+    redis = doc["services"]["redis"]
+    assert "ports" not in redis and any(v.startswith("redis-data:") for v in redis["volumes"])
+    assert "--requirepass" in redis["command"]
+    specs = load_compose(env={"REDIS_PASSWORD": "pw", "DEXMODE_VLA_TOKEN": "v", "DEXMODE_COPILOT_TOKEN": "c"})
+    assert specs["robot_gateway"].environment["REDIS_URL"] == "redis://:pw@redis:6379/0"
+    assert specs["vla_server"].environment["DEXMODE_VLA_TOKEN"] == "v"
+    assert specs["copilot_server"].environment["DEXMODE_COPILOT_TOKEN"] == "c"
+    gw = specs["robot_gateway"].environment
+    assert (gw["DEXMODE_VLA_TOKEN"], gw["DEXMODE_COPILOT_TOKEN"]) == ("v", "c")  # the gateway is their client
+    assert all(p.startswith("127.0.0.1:") for p in yaml.safe_load(COMPOSE_FILE.read_text())["services"][
+        "robot_gateway"]["ports"] for p in [interpolate(p, {})])  # fmt: skip
+    assert load_compose(env={})["redis"].command  # locally the store is embedded: no password needed

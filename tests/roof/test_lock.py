@@ -19,46 +19,69 @@ LOCKED_EXTRAS = ("sim", "vla", "copilot", "gateway", "teleop", "dataset", "dev")
 _PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s;\\]+)\s*(?:;\s*([^\\]+?))?\s*\\?$")
 
 
-def locked() -> dict[str, tuple[Version, str | None]]:
-    """Canonical name -> (pinned version, marker) of every package in the lock."""
+IMAGE_LOCKS = {
+    "requirements/gateway.lock": ("gateway",),
+    "requirements/copilot.lock": ("copilot",),
+    "requirements/vla-cuda.lock": ("vla",),
+}
+"""Each image's lock and the extras it was compiled for (``make lock``)."""
+ALL_LOCKS = {"requirements.lock": LOCKED_EXTRAS, **IMAGE_LOCKS}
+
+
+def locked(path: Path = LOCK) -> dict[str, tuple[Version, str | None]]:
+    """Canonical name -> (pinned version, marker) of every package in a lock."""
     pins: dict[str, tuple[Version, str | None]] = {}
-    for line in LOCK.read_text().splitlines():
+    for line in path.read_text().splitlines():
         if m := _PIN.match(line):
             pins[canonicalize_name(m.group(1))] = (Version(m.group(2)), m.group(3))
     return pins
 
 
-def direct_requirements() -> list[Requirement]:
-    """The project's dependencies and those of every locked extra (self-references excluded)."""
+def direct_requirements(extras: tuple[str, ...] = LOCKED_EXTRAS) -> list[Requirement]:
+    """The project's dependencies and those of ``extras`` (self-references excluded)."""
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     reqs = [Requirement(r) for r in project["dependencies"]]
-    for extra in LOCKED_EXTRAS:
+    for extra in extras:
         reqs += [Requirement(r) for r in project["optional-dependencies"][extra]]
     return [r for r in reqs if canonicalize_name(r.name) != "dexmode"]
 
 
-def test_every_direct_requirement_is_pinned_within_its_range() -> None:
-    pins, env = locked(), default_environment()
-    assert len(pins) > 50, "the lock parsed to almost nothing"
-    for req in direct_requirements():
+@pytest.mark.parametrize("lock", sorted(ALL_LOCKS))
+def test_every_direct_requirement_is_pinned_within_its_range(lock: str) -> None:
+    pins, env = locked(ROOT / lock), default_environment()
+    assert len(pins) > 20, f"{lock} parsed to almost nothing"
+    for req in direct_requirements(ALL_LOCKS[lock]):
         if req.marker is not None and not req.marker.evaluate(env):
             continue
         name = canonicalize_name(req.name)
-        assert name in pins, f"{req.name} is in pyproject.toml but not in requirements.lock: run `make lock`"
+        assert name in pins, f"{req.name} is in pyproject.toml but not in {lock}: run `make lock`"
         version = pins[name][0]
         assert req.specifier.contains(version, prereleases=True), (
-            f"requirements.lock pins {req.name}=={version}, outside pyproject.toml's {req.specifier}: run `make lock`"
+            f"{lock} pins {req.name}=={version}, outside pyproject.toml's {req.specifier}: run `make lock`"
         )
 
 
-def test_the_lock_names_no_direct_dependency_pyproject_dropped() -> None:
-    direct = {canonicalize_name(r.name) for r in direct_requirements()}
-    blocks = re.split(r"\n(?=[A-Za-z0-9])", LOCK.read_text())
+@pytest.mark.parametrize("lock", sorted(ALL_LOCKS))
+def test_the_lock_names_no_direct_dependency_pyproject_dropped(lock: str) -> None:
+    direct = {canonicalize_name(r.name) for r in direct_requirements(ALL_LOCKS[lock])}
+    blocks = re.split(r"\n(?=[A-Za-z0-9])", (ROOT / lock).read_text())
     for block in blocks:
         if m := _PIN.match(block.splitlines()[0]):
             name = canonicalize_name(m.group(1))
             if "dexmode (pyproject.toml)" in block:
-                assert name in direct, f"requirements.lock keeps {name} for pyproject.toml, which no longer asks for it"
+                assert name in direct, f"{lock} keeps {name} for pyproject.toml, which no longer asks for it"
+
+
+def test_the_images_share_the_development_pins() -> None:
+    dev = locked()
+    for lock in IMAGE_LOCKS:
+        for name, (version, _) in locked(ROOT / lock).items():
+            if name in dev and name != "torch":
+                assert version == dev[name][0], f"{lock} pins {name}=={version}, requirements.lock {dev[name][0]}"
+    assert "torch" not in locked(ROOT / "requirements/gateway.lock")  # the gateway carries no torch
+    assert str(locked(ROOT / "requirements/copilot.lock")["torch"][0]).endswith("+cpu")
+    cuda = locked(ROOT / "requirements/vla-cuda.lock")
+    assert not str(cuda["torch"][0]).endswith("+cpu") and any(n.startswith("nvidia-") for n in cuda)
 
 
 def test_the_lock_has_hashes_and_the_cpu_torch() -> None:

@@ -12,6 +12,7 @@ UNAVAILABLE / DEADLINE_EXCEEDED -> UnavailableError.
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 from collections.abc import Iterator
@@ -62,18 +63,23 @@ def _domain_error(err: grpc.RpcError) -> DexmodeError:
     return DexmodeError(f"{code.name if code else 'UNKNOWN'}: {details}")
 
 
+TOKEN_ENV = "DEXMODE_COPILOT_TOKEN"
+"""Environment variable holding the bearer token, read by both the server and (by default) the client."""
+
+
 class CopilotClient:
     """Client of one copilot server (or a ``dns:///`` target balanced round-robin).
 
     Args:
         target: ``HOST:PORT`` or any gRPC target.
         timeout: per-call deadline in seconds for unary calls.
-        token: bearer token sent as ``authorization`` metadata, when the server asks for one.
+        token: bearer token sent as ``authorization`` metadata; None reads ``$DEXMODE_COPILOT_TOKEN``, "" sends none.
     """
 
     def __init__(self, target: str, timeout: float = 2.0, token: str | None = None) -> None:
         self.target = target
         self.timeout = timeout
+        token = os.environ.get(TOKEN_ENV) if token is None else token
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
         options = [("grpc.lb_policy_name", "round_robin"), ("grpc.enable_retries", 1)]
         self._channel = grpc.insecure_channel(target, options=options)

@@ -16,6 +16,7 @@ on the stream INVALID_ARGUMENT -> ValidationError and UNAVAILABLE / DEADLINE_EXC
 from __future__ import annotations
 
 import json
+import os
 import urllib.error
 import urllib.request
 from typing import Any
@@ -49,6 +50,10 @@ def _http_error(what: str, status: int, body: Any) -> DexmodeError:
     return DexmodeError(f"{head}: {detail}")
 
 
+TOKEN_ENV = "DEXMODE_ROBOT_TOKEN"
+"""Environment variable holding the gateway's bearer token, read by the gateway and (by default) this client."""
+
+
 class RobotGatewayClient:
     """Client of one robot gateway: its REST API and its Teleop gRPC stream.
 
@@ -56,7 +61,7 @@ class RobotGatewayClient:
         rest_url: base URL of the REST API, e.g. ``http://127.0.0.1:8080``.
         grpc_target: ``HOST:PORT`` of the Teleop gRPC server (None: no stream calls); the channel opens lazily.
         timeout: seconds per REST call.
-        token: bearer token sent with Teleop calls, when the gateway asks for one.
+        token: bearer token sent with every REST and Teleop call; None reads ``$DEXMODE_ROBOT_TOKEN``, "" sends none.
     """
 
     def __init__(
@@ -69,7 +74,9 @@ class RobotGatewayClient:
         self.rest_url = rest_url.rstrip("/")
         self.grpc_target = grpc_target
         self.timeout = timeout
+        token = os.environ.get(TOKEN_ENV) if token is None else token
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        self._headers = {"content-type": "application/json", **dict(self._metadata)}
         self._channel: grpc.Channel | None = None
 
     # --- REST ---------------------------------------------------------------------------------
@@ -78,9 +85,7 @@ class RobotGatewayClient:
         """One REST call; returns the decoded JSON body of a 2xx answer, else raises the domain error."""
         what = f"{method} {path}"
         data = json.dumps(body).encode() if body is not None else None
-        req = urllib.request.Request(
-            self.rest_url + path, data=data, method=method, headers={"content-type": "application/json"}
-        )
+        req = urllib.request.Request(self.rest_url + path, data=data, method=method, headers=self._headers)
         try:
             with urllib.request.urlopen(req, timeout=timeout or self.timeout) as resp:  # noqa: S310 (a configured URL)
                 return json.loads(resp.read() or b"null")
