@@ -22,8 +22,8 @@ GATEWAY = "http://127.0.0.1:8080"
 
 def demo_instruction(seed: int) -> str:
     """The instruction the demo checkpoint was trained with for this scene seed (the rightmost object)."""
-    from services.vla_server.training.scripted import OBJECT_WORDS, choose_target
     from sim.simulator import Simulator
+    from sim.tasks.tabletop_pick import OBJECT_WORDS, choose_target
 
     sim = Simulator("tabletop")
     try:

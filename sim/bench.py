@@ -1,4 +1,4 @@
-"""Sim benchmarks (issue 3): physics real-time factor, render cost, in-hand env throughput."""
+"""Sim benchmarks: physics real-time factor, render cost, in-hand env throughput, each task's expert episode."""
 
 from __future__ import annotations
 
@@ -17,6 +17,17 @@ def physics_rtf(seconds: float = 2.0) -> float:
     t = time.perf_counter()
     mujoco.mj_step(sim.model, sim.data, n)
     return n * sim.timestep / (time.perf_counter() - t)
+
+
+def task_rtf(name: str, seed: int = 0, max_steps: int | None = None) -> float:
+    """Sim seconds per wall second of one expert episode of task ``name`` (reset, planning and physics; no
+    rendering), one core."""
+    from services.common import embodiment as emb
+    from sim.tasks import make_task
+    from sim.tasks.rollout import run_expert
+
+    res = run_expert(make_task(name), seed, max_steps=max_steps)
+    return res.steps / emb.CONTROL_HZ / res.wall_s
 
 
 def render_ms(size: int = 224, frames: int = 20) -> float:
@@ -85,9 +96,12 @@ def _best(fn, repeats: int):  # type: ignore[no-untyped-def]
 
 def run(quick: bool = False, repeats: int = 3) -> dict[str, object]:
     """All figures of ``dexmode sim bench`` (rates: best of ``repeats``)."""
+    from sim.tasks import task_names
+
     steps, k = (10, 1) if quick else (40, repeats)
     one = _best(lambda: inhand_steps_per_s(1, steps=steps), k)
     raw = _best(lambda: raw_steps_per_s(steps=steps), k)
+    tasks = {n: _best(lambda n=n: task_rtf(n, max_steps=50 if quick else None), k) for n in task_names()}
     return {
         "physics_rtf": _best(lambda: physics_rtf(0.5 if quick else 2.0), k),
         "render_ms_224": -_best(lambda: -render_ms(frames=3 if quick else 20), k),
@@ -96,4 +110,5 @@ def run(quick: bool = False, repeats: int = 3) -> dict[str, object]:
         "inhand_env_vs_raw": one / raw,
         "inhand_substeps": 10,
         "inhand_num_envs": 64,
+        "task_rtf": tasks,
     }

@@ -1,4 +1,4 @@
-"""``dexmode sim``: info, render, bench. Only typer and the standard library load at import."""
+"""``dexmode sim``: info, render, bench, tasks, expert. Only typer and the standard library load at import."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-app = typer.Typer(help="The MuJoCo robot: info, render, bench.", no_args_is_help=True)
+app = typer.Typer(help="The MuJoCo robot: info, render, bench, tasks, expert.", no_args_is_help=True)
 
 
 @app.command("info")
@@ -70,12 +70,67 @@ def bench(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
     quick: Annotated[bool, typer.Option(help="Fewer iterations (smoke).")] = False,
 ) -> None:
-    """Physics real-time factor, render ms per 224² frame, in-hand env steps/s and its ratio to raw mj_step."""
+    """Physics real-time factor, render ms per 224² frame, in-hand env steps/s and its ratio to raw mj_step,
+    and each task's expert-episode real-time factor."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     from sim.bench import run
 
     res = run(quick=quick)
     typer.echo(json.dumps(res, indent=None if as_json else 2))
+
+
+@app.command("tasks")
+def tasks(as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False) -> None:
+    """The tasks with physics: instructions, hands, copilot (hand, skill, axis), step limit, metrics."""
+    from services.common.tasks import task_info
+    from sim.tasks import task_classes
+
+    out = []
+    for name, cls in task_classes().items():
+        info = task_info(name)
+        copilot = {"hand": info.copilot_hand, "skill": info.skill, "axis": info.axis} if info.copilot_hand else None
+        out.append({"name": name, "instructions": list(info.instructions), "hands": list(cls.hands),
+                    "copilot": copilot, "max_steps": info.max_steps, "metrics": list(info.metrics)})  # fmt: skip
+    typer.echo(json.dumps(out, indent=None if as_json else 2))
+
+
+@app.command("expert")
+def expert(
+    task: Annotated[str, typer.Option("--task", help="Task name (dexmode sim tasks).")],
+    seeds: Annotated[int, typer.Option("--seeds", min=1, help="Episodes, one per seed.")] = 10,
+    seed: Annotated[int, typer.Option("--seed", help="First seed.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    video: Annotated[str | None, typer.Option("--video", help="GIF of the first seed's episode.")] = None,
+) -> None:
+    """Run a task's scripted expert over seeds; success rate, mean progress and steps, wall time."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import time
+
+    from tqdm import tqdm
+
+    from services.common.names import UnknownNameError
+    from sim.tasks import make_task
+    from sim.tasks.rollout import run_expert
+
+    try:
+        sim_task = make_task(task)
+    except UnknownNameError as e:
+        typer.echo(f"error: {e.problem}", err=True)
+        raise typer.Exit(2) from None
+    t0 = time.perf_counter()
+    results = [
+        run_expert(sim_task, s, video=video if s == seed else None)
+        for s in tqdm(range(seed, seed + seeds), desc=task, unit="ep")
+    ]
+    out = {
+        "task": task,
+        "seeds": seeds,
+        "success_rate": sum(r.success for r in results) / seeds,
+        "progress_mean": round(sum(r.progress for r in results) / seeds, 4),
+        "steps_mean": round(sum(r.steps for r in results) / seeds, 2),
+        "wall_s": round(time.perf_counter() - t0, 2),
+    }
+    typer.echo(json.dumps(out, indent=None if as_json else 2))
 
 
 if __name__ == "__main__":

@@ -118,3 +118,73 @@ def get_object(name: str) -> ObjectSpec:
         UnknownNameError: no object has that name (a ``KeyError``); the message offers the closest.
     """
     return lookup(OBJECTS, name, "object")
+
+
+@dataclass(frozen=True)
+class GearSpec:
+    """A spur gear with a bore, for ``gears``: a ring of boxes around the hole (MuJoCo has no concave geoms).
+
+    Attributes:
+        name: registry key.
+        radius: outer radius of the ring (the root circle; the teeth are visual), m.
+        bore: bore radius, m: the ring's inner faces sit this far from the axis (a regular polygon's inradius).
+        height: thickness along the axis, m.
+        mass: kg.
+        friction: sliding friction coefficient.
+        rgba: colour.
+        segments: boxes in the ring.
+    """
+
+    name: str
+    radius: float
+    bore: float
+    height: float
+    mass: float
+    friction: float = 0.8
+    rgba: str = "0.9 0.9 0.9 1"
+    segments: int = 12
+
+
+GEARS: Final[dict[str, GearSpec]] = {
+    "gear_small": GearSpec("gear_small", 0.018, 0.0045, 0.040, 0.040, rgba="0.95 0.75 0.1 1"),
+    "gear_medium": GearSpec("gear_medium", 0.022, 0.0060, 0.040, 0.060, rgba="0.2 0.65 0.3 1"),
+    "gear_large": GearSpec("gear_large", 0.026, 0.0075, 0.040, 0.085, rgba="0.25 0.4 0.9 1"),
+}
+
+
+def gear_body(spec: GearSpec, pos: str) -> str:
+    """MJCF body with a free joint named ``spec.name``; its frame sits at the gear's centre, z along the axis."""
+    n, r_in, r_out, h = spec.segments, spec.bore, spec.radius, spec.height / 2
+    half_w = r_out * np.tan(np.pi / n)  # each box covers its sector out to the outer radius
+    f = f'friction="{spec.friction:.4g} {0.01 * spec.friction:.4g} {0.0002 * spec.friction:.4g}"'
+    parts = []
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        c = (r_in + r_out) / 2
+        parts.append(
+            f'<geom name="{spec.name}_ring{i}" class="object" type="box" '
+            f'pos="{c * np.cos(a):.5g} {c * np.sin(a):.5g} 0" '
+            f'euler="0 0 {a:.5g}" size="{(r_out - r_in) / 2:.5g} {half_w:.5g} {h:.5g}" rgba="{spec.rgba}" {f}/>'
+        )
+        b = a + np.pi / n  # a tooth between two ring boxes, drawn only
+        parts.append(
+            f'<geom class="object_visual" type="box" pos="{(r_out + 0.002) * np.cos(b):.5g} '
+            f'{(r_out + 0.002) * np.sin(b):.5g} 0" euler="0 0 {b:.5g}" size="0.003 0.0025 {0.9 * h:.5g}" '
+            f'rgba="{spec.rgba}"/>'
+        )
+    # a thick-walled cylinder's inertia, about its centre
+    m, r2 = spec.mass, r_in**2 + r_out**2
+    ixx, izz = m * (3 * r2 + 4 * h * h) / 12, m * r2 / 2
+    return (
+        f'<body name="{spec.name}" pos="{pos}"><freejoint name="{spec.name}"/>'
+        f'<inertial pos="0 0 0" mass="{m:.6g}" diaginertia="{ixx:.6g} {ixx:.6g} {izz:.6g}"/>{"".join(parts)}</body>'
+    )
+
+
+def get_gear(name: str) -> GearSpec:
+    """Look up a gear.
+
+    Raises:
+        UnknownNameError: no gear has that name (a ``KeyError``); the message offers the closest.
+    """
+    return lookup(GEARS, name, "gear")

@@ -29,7 +29,8 @@ class TaskInfo:
         instructions: language prompts an episode of this task may carry (the first is the default).
         copilot_hand: the hand the VLA trigger hands to IMCopilot (``left``/``right``), or None.
         skill, axis: the IMCopilot skill and axis that hand gets.
-        success: ``lift`` (an object rose >= 5 cm), ``rotate`` (turned >= 2π, no drop), or None (not judged).
+        success: ``lift`` (an object rose >= 5 cm), ``rotate`` (turned >= 2π, no drop), ``gears`` (all three
+            gears seated), or None (not judged).
         max_steps: the step limit of one episode at the control rate.
         metrics: the task metrics a backend reports for it (names only).
     """
@@ -56,10 +57,16 @@ class TaskInfo:
             return metrics["max_object_lift_m"] >= LIFT_SUCCESS_M
         if self.success == "rotate" and "rotation_rad" in metrics:
             return abs(metrics["rotation_rad"]) >= 2 * math.pi and not metrics.get("dropped", 0.0)
+        if self.success == "gears" and "gears_seated" in metrics:
+            return metrics["gears_seated"] >= GEARS
         return None
 
 
+GEARS = 3
+"""Gears of ``gear_assembling``, each to be seated on its own shaft."""
+
 _LIFT = ("max_object_lift_m",)
+_GEARS = ("gears_seated", "gear_small_depth_m", "gear_medium_depth_m", "gear_large_depth_m")
 _ROTATE = ("rotation_rad", "dropped")
 
 TASKS: Mapping[str, TaskInfo] = MappingProxyType(
@@ -81,6 +88,9 @@ TASKS: Mapping[str, TaskInfo] = MappingProxyType(
             TaskInfo("tabletop_rotate", "tabletop", ("rotate the apple",), "right", "rotate", "z+", None, 500),
             TaskInfo(
                 "inhand_rotate", "inhand/tennis", ("rotate the ball",), "right", "rotate", "z+", "rotate", 1000, _ROTATE
+            ),  # fmt: skip
+            TaskInfo(
+                "gear_assembling", "gears", ("put each gear on its shaft",), None, "hold", "z+", "gears", 3000, _GEARS
             ),  # fmt: skip
             TaskInfo("idle", "tabletop", (), None, "hold", "z+", None, 500),
         )

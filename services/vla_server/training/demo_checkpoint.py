@@ -3,7 +3,7 @@
     python -m services.vla_server.training.demo_checkpoint --episodes 36 --steps 1500 \
         --out services/vla_server/checkpoints/demo_tiny
 
-Each demonstration is a joint-space reach, grasp and lift (``scripted.py``) with the IMCopilot trigger
+Each demonstration is the ``tabletop_pick`` expert's reach, grasp and lift (``scripted.py``) with the IMCopilot trigger
 raised while the hand holds the object. Samples are taken every ``image_every`` ticks: the three VLA
 views, state, force and tactile at that tick, and the next ``H`` commanded actions as the target chunk
 (the last action repeats past the end). While the trigger is up the right hand is the copilot's, so its

@@ -1,6 +1,8 @@
-"""Scripted tabletop demos (real MuJoCo) and the demo-checkpoint dataset built from them."""
+"""Scripted tabletop demos (real MuJoCo) and the demo-checkpoint dataset built from them.
 
-import mujoco
+The pick itself (IK, keyframes, pedal) is tested in ``tests/sim/test_tasks.py``.
+"""
+
 import numpy as np
 import pytest
 import torch
@@ -17,21 +19,6 @@ def sim():
     s = Simulator("tabletop")
     yield s
     s.close()
-
-
-def test_ik_puts_the_palm_on_target_facing_down(sim):
-    sim.reset(3)
-    cfg = scripted.ScriptConfig()
-    target = np.array([0.55, -0.15, 0.90])
-    q = scripted.solve_ik(sim, sim.data.ctrl[scripted.IK_INDEX].copy(), target, cfg)
-    d = mujoco.MjData(sim.model)
-    d.qpos[:] = sim.data.qpos
-    qadr, _ = scripted._arm_dofs(sim.model)
-    d.qpos[qadr] = q
-    mujoco.mj_kinematics(sim.model, d)
-    sid = sim.model.site(scripted.PALM_SITE).id
-    assert np.linalg.norm(d.site_xpos[sid] - target) < 5e-3
-    assert d.site_xmat[sid].reshape(3, 3)[:, 2] @ np.array([0, 0, -1.0]) > 0.98
 
 
 def test_scripted_pick_lifts_the_object_and_raises_the_trigger_after_closing(sim):
