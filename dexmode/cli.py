@@ -55,7 +55,7 @@ def _mount(parent: typer.Typer, name: str, module: str, attr: str, help: str) ->
 
 _MOUNTS: list[tuple[str, str, str, str, str]] = [
     # (parent, name, module, attribute, help)
-    ("root", "sim", "sim.cli", "app", "The MuJoCo robot: info, render, bench."),
+    ("root", "sim", "sim.cli", "app", "The MuJoCo robot and its tasks: info, render, bench, tasks, expert."),
     ("root", "model", "services.vla_server.model.cli", "app", "MoDE-VLA model tools."),
     ("serve", "vla", "services.vla_server.cli", "app", "Serve MoDE-VLA over gRPC."),
     ("serve", "copilot", "services.copilot_server.cli", "serve_app", "Serve IMCopilot skills over gRPC."),
@@ -65,6 +65,7 @@ _MOUNTS: list[tuple[str, str, str, str, str]] = [
     ("train", "copilot", "services.copilot_server.cli", "train_app", "Train an IMCopilot skill."),
     ("train", "copilot-experts", "services.copilot_server.cli", "experts_app", "Join per-object copilot runs."),
     ("eval", "copilot", "services.copilot_server.cli", "eval_app", "Evaluate IMCopilot skills."),
+    ("dataset", "export", "services.common.datasets.cli", "app", "Export episodes to a LeRobotDataset v3.0."),
 ]
 _PARENTS: dict[str, typer.Typer] = {"root": app, "serve": serve_app}
 
