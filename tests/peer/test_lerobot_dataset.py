@@ -2,7 +2,7 @@
 
 Setup (LeRobot 0.6 needs Python 3.12):
 
-    python3.12 -m venv /tmp/peer-ds && /tmp/peer-ds/bin/pip install "lerobot==0.6.1" pytest
+    python3.12 -m venv /tmp/peer-ds && /tmp/peer-ds/bin/pip install "lerobot[dataset]==0.6.1" pytest
     /tmp/peer-ds/bin/python -m pytest -m peer -o addopts="" -p no:cacheprovider tests/peer/test_lerobot_dataset.py -s
 
 The episodes are made and exported by our own environment (``.venv``, run as a subprocess: this file
