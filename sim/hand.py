@@ -16,6 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Final
 
+import numpy as np
+
 from services.common import embodiment as emb
 
 HAND_CONTYPE: Final = 1
@@ -223,3 +225,37 @@ HAND_DEFAULTS: Final = f"""
   conaffinity="{WORLD_CONTYPE}" friction="1.0 0.01 0.0002" rgba="0.85 0.55 0.4 1" group="0"/></default>
 """
 """``<default>`` classes the hand uses; scenes paste this inside their ``<default>`` block."""
+
+
+PINCH_CENTRE: Final = (0.062, -0.018, 0.022)
+"""Where the :func:`pinch` synergy's grip closes, m, in the right palm site's frame (x along the fingers, z out of
+the palm): index and middle hook down in front of it, the thumb opposes them from the wrist side, all three pads
+at this depth below the palm face (the left hand mirrors y)."""
+
+_PINCH_ANCHORS: Final = (
+    (0.050, (0.074, 0.722, 0.102, -0.142, 1.151, 0.280, 0.167, 0.981, 1.000, 1.400)),
+    (0.040, (-0.066, 1.109, 0.260, -0.207, 1.406, 0.384, 0.296, 0.772, 1.000, 1.382)),
+    (0.030, (-0.128, 1.388, 0.377, -0.228, 1.622, 0.471, 0.332, 0.655, 1.000, 0.869)),
+    (0.020, (-0.134, 1.618, 0.471, -0.202, 1.809, 0.543, 0.481, 0.524, 0.847, 0.516)),
+    (0.010, (-0.081, 1.811, 0.545, -0.088, 1.900, 0.798, 0.739, 0.417, 0.482, 0.265)),
+)
+"""``(half-aperture m, joint angles)`` solved so the fingertip sites sit ``±half-aperture`` along x from
+:data:`PINCH_CENTRE`; the angles are those of :data:`_PINCH_JOINTS`."""
+_PINCH_JOINTS: Final = (
+    *("index_mcp_fe", "index_pip", "index_dip", "middle_mcp_fe", "middle_pip", "middle_dip"),
+    *("thumb_cmc_fe", "thumb_cmc_aa", "thumb_mcp_fe", "thumb_ip"),
+)
+
+
+def pinch(half_aperture: float) -> dict[str, float]:
+    """A top-down tripod pinch: thumb against index + middle across :data:`PINCH_CENTRE`, ring and pinky flat.
+
+    ``half_aperture`` (m, clipped to 0.01–0.05) is each side's fingertip-site distance from the centre along the
+    fingers' axis; closing it past an object's half-width squeezes it. Linear between the solved anchors.
+    """
+    widths = np.array([w for w, _ in _PINCH_ANCHORS])[::-1]
+    angles = np.array([q for _, q in _PINCH_ANCHORS])[::-1]
+    out = dict.fromkeys(JOINT_SPECS, 0.0)
+    for k, joint in enumerate(_PINCH_JOINTS):
+        out[joint] = float(np.interp(half_aperture, widths, angles[:, k]))
+    return out

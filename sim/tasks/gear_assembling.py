@@ -3,10 +3,11 @@
 A gear is seated when its axis is on its shaft's (within the clearance plus 1 mm) and its bottom is within
 2 mm of the plate the shaft stands on. Progress is gears seated / 3; success is all three seated.
 
-The expert (:class:`GearExpert`) drives the right arm by IK on the palm site and the hand by the cupping
-synergy, through joint targets only. It inserts under a force guard: it descends slowly, estimates the
-vertical contact force from the arm joint torques (and the fingertip wrenches), and when resistance rises
-before the seat it backs off and tries the next point of a spiral around where it believes the shaft is.
+The expert (:class:`GearExpert`) drives the right arm by IK on the palm site and the hand by a top-down
+tripod pinch, through joint targets only. It stands the held gear upright by turning the palm, then inserts
+under a force guard: it descends slowly, estimates the vertical contact force from the arm joint torques (and
+the fingertip wrenches), and when resistance rises before the seat it backs off and tries the next point of a
+spiral around the shaft.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ SEAT_TOL: Final = 0.002
 AXIS_TOL: Final = scene.CLEARANCE + 0.001
 """A gear is on its shaft when its axis is at most this far from the shaft's, m."""
 METRICS: Final = ("gears_seated", *(f"{g}_depth_m" for g in scene.GEAR_NAMES))
-"""``gears_seated`` (0..3) and how far each gear has gone down its shaft (0 off the shaft, 0.02 seated)."""
+"""``gears_seated`` (0..3) and how far each gear has gone down its shaft (0 off the shaft, the shaft length seated)."""
 
 
 def gear_pose(model: mujoco.MjModel, data: mujoco.MjData, gear: str) -> tuple[np.ndarray, np.ndarray]:

@@ -2,18 +2,21 @@
 
 The expert reads the sim (gear poses, the palm site, joint torques and fingertip wrenches) and sends joint
 targets only. The palm follows Cartesian waypoints by IK on the palm site each tick, with an integral term
-that takes out the arm's sag under gravity; the hand opens flat and closes along the cupping synergy.
+that takes out the arm's sag under gravity. The hand grips each gear with the top-down tripod pinch
+(:func:`sim.hand.pinch`): opened past the rim, lowered around the gear, then closed evenly from both sides so
+the gear is centred, not pushed over. A pick that leaves the gear behind or tilted is put down and redone.
 
-The insertion descends slowly while it estimates the vertical contact force on the palm from the right arm's
-joint torques, ``f = -(J^T)^+ (tau - tau_0)`` with ``tau_0`` read just before the descent, and the change in
-the fingertips' pad forces. Resistance before the gear reaches the seat is a jam: the expert lifts the gear
-back to where the descent started and tries again from the next point of a spiral (a sunflower pattern)
-around where it believes the shaft is.
+Before each insertion try the palm turns by the gear's observed tilt, so its axis stands vertical, and moves
+the gear over the shaft from where the gear really is. The descent is slow; it estimates the vertical contact
+force on the palm from the right arm's joint torques, ``f = -(J^T)^+ (tau - tau_0)``, and the fingertips'
+pad forces, each against a baseline that follows slow drift. Resistance before the seat is a jam: the expert
+backs off and tries the next point of a spiral (a sunflower pattern) around the shaft; resistance within a
+few mm of the plate is the seat. A gear that falls out of the pinch is picked again.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 
 import mujoco
@@ -30,6 +33,9 @@ from sim.tasks.base import Expert, ExpertCommand
 
 DT = 1.0 / emb.CONTROL_HZ
 GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
+PALM_DOWN = np.diag([1.0, -1.0, -1.0])
+"""The palm frame with the fingers along world +x and the palm facing down."""
+TIP_RADIUS = 0.009  # fingertip capsule radius, m: the pinch's tip sites stop this far outside the rim
 
 
 @dataclass(frozen=True)
@@ -41,16 +47,20 @@ class GearExpertConfig:
     """
 
     order: tuple[str, ...] = scene.GEAR_NAMES
-    grasp_ahead: float = 0.045  # the gear's back edge this far ahead of the palm site (its front under the fingers)
-    grasp_gap: float = 0.0  # palm face above the gear's top at the grasp
+    grasp_gap: float = 0.006  # palm face above the gear's top at the grasp
+    preshape: float = 0.012  # pinch opened this far past the gear's rim before it descends around it
+    squeeze: float = 0.010  # pinch closed this far inside the rim (the fingers stop on it and press)
+    pick_tries: int = 3
+    max_tilt: float = 0.35  # rad: a gear picked tilted further is put down and picked again
     hover: float = 0.08  # palm above its grasp height before descending
     carry: float = 0.05  # gear bottom above the shaft top while carrying
     align: float = 0.006  # gear bottom above the shaft top where the insertion starts
-    close_scale: float = 2.8  # times the hand's cupping posture
     move_speed: float = 0.25
     descend_speed: float = 0.015
     jam_force: float = 3.0
     jam_tactile: float = 2.0
+    baseline_rate: float = 0.05  # per tick: how fast the force baselines follow a slow drift
+    seat_depth: float = 0.003  # gear bottom within this of the plate: resistance here is the seat
     spiral_step: float = 0.0008  # sunflower radius step: point k sits at step * sqrt(k)
     search_tries: int = 30
     insert_offset: tuple[float, float] = (0.0, 0.0)
@@ -74,8 +84,9 @@ class GearExpert(Expert):
         self._arm_dofs = ik.chain_dofs(sim.model, emb.JOINT_NAMES[emb.RIGHT_ARM])[1]
         self._site = sim.model.site(ik.palm_site("right")).id
         self._q = sim.data.ctrl[self._idx].copy()
-        self._hand = _synergy(0.0)
+        self._hand = _open()
         self._bias = np.zeros(3)
+        self._rot = PALM_DOWN.copy()  # the palm's goal frame
         self._state: SimState | None = None
         self._script = self._run()
         self._last: ExpertCommand | None = None
@@ -113,50 +124,79 @@ class GearExpert(Expert):
     def _command(self, goal: np.ndarray, integrate: np.ndarray | bool = True) -> ExpertCommand:
         """Targets that bring the palm site to ``goal``; ``integrate`` masks the axes whose sag is integrated."""
         self._bias += self.cfg.sag_gain * np.asarray(integrate, dtype=float) * (goal - self.palm())
-        self._q = ik.solve_palm(self.sim, "right", self._q, ik.PalmGoal(goal + self._bias), ik.IKConfig(iters=12))
+        palm_goal = ik.PalmGoal(goal + self._bias, tuple(self._rot[:, 0]), tuple(self._rot[:, 2]))
+        self._q = ik.solve_palm(self.sim, "right", self._q, palm_goal, ik.IKConfig(iters=12))
         q = self.sim.data.ctrl[: emb.STATE_DIM].copy()
         q[self._idx] = self._q
         q[emb.RIGHT_HAND] = self._hand
         return ExpertCommand(TeleopTargets(arm=q[emb.ARM], hand=q[emb.HAND], body=q[emb.BODY]))
 
-    def _move(self, goal: np.ndarray, speed: float | None = None, settle: int = 10) -> Iterator[ExpertCommand]:
-        """A straight palm path from where it is now to ``goal``, then ``settle`` ticks there."""
-        start = self.palm()
-        n = max(1, int(np.linalg.norm(goal - start) / ((speed or self.cfg.move_speed) * DT)))
+    def _move(
+        self, goal: np.ndarray, speed: float | None = None, settle: int = 10, turn: np.ndarray | None = None
+    ) -> Iterator[ExpertCommand]:
+        """A straight palm path from where it is now to ``goal``, then ``settle`` ticks there.
+
+        ``turn`` (a rotation vector, rad, world frame) turns the palm's goal frame by that much along the way.
+        """
+        start, rot0 = self.palm(), self._rot.copy()
+        turn = np.zeros(3) if turn is None else turn
+        dist = max(np.linalg.norm(goal - start), 0.05 * np.linalg.norm(turn))  # 0.05 m of path per radian
+        n = max(1, int(dist / ((speed or self.cfg.move_speed) * DT)))
         for k in range(1, n + 1 + settle):
             a = min(k / n, 1.0)
-            yield self._command(start + (3 * a * a - 2 * a**3) * (goal - start))
+            s = 3 * a * a - 2 * a**3
+            self._rot = _rotation(s * turn) @ rot0
+            yield self._command(start + s * (goal - start))
 
-    def _close(self, goal: np.ndarray, scale: float, ticks: int = 30) -> Iterator[ExpertCommand]:
+    def _shape(self, goal: np.ndarray, hand: np.ndarray, ticks: int = 30) -> Iterator[ExpertCommand]:
+        """Move the hand's targets linearly to ``hand`` over ``ticks`` while the palm holds ``goal``."""
         start = self._hand.copy()
         for k in range(1, ticks + 1):
-            self._hand = start + k / ticks * (_synergy(scale) - start)
+            self._hand = start + k / ticks * (hand - start)
             yield self._command(goal, integrate=False)
 
     # --- the script ----------------------------------------------------------------------------
 
     def _run(self) -> Iterator[ExpertCommand]:
         for g in self.cfg.order:
-            yield from self._pick(g)
-            yield from self._insert(g)
-            yield from self._release(g)
+            for _ in range(self.cfg.pick_tries):  # a gear dropped on the way is picked again
+                if not (yield from self._pick(g)):
+                    break
+                outcome = yield from self._insert(g)
+                yield from self._release(g)
+                if outcome != "dropped":
+                    break
         while True:
             yield self._command(self.palm(), integrate=False)
 
     def _grasp_point(self, g: str) -> np.ndarray:
-        spec = get_gear(g)
-        c = self.gear(g)
-        return np.array([c[0] - spec.radius - self.cfg.grasp_ahead, c[1], c[2] + spec.height / 2 + self.cfg.grasp_gap])
+        """The palm site that puts the pinch centre on ``g``'s axis with the palm face ``grasp_gap`` above its top."""
+        spec, c = get_gear(g), self.gear(g)
+        cx, cy, cz = sim_hand.PINCH_CENTRE  # palm-site frame; palm down, fingers along +x: its y is world -y
+        top = c[2] + spec.height / 2
+        return np.array([c[0] - cx, c[1] + cy, top + self.cfg.grasp_gap])
 
-    def _pick(self, g: str) -> Iterator[ExpertCommand]:
-        self.log.append((g, "reach"))
-        grasp = self._grasp_point(g)
-        self._hand = _synergy(0.0)
-        yield from self._move(grasp + [0, 0, self.cfg.hover])
-        yield from self._move(grasp, speed=0.1)
-        yield from self._close(grasp, self.cfg.close_scale)
-        self.log.append((g, "lift"))
-        yield from self._move(grasp + [0, 0, self.cfg.hover])
+    def _pick(self, g: str) -> Generator[ExpertCommand, None, bool]:
+        """Pinch ``g`` from above and lift it; a pick that leaves it behind or tilted past ``max_tilt`` is redone."""
+        rim = get_gear(g).radius + TIP_RADIUS
+        for _ in range(self.cfg.pick_tries):
+            self.log.append((g, "reach"))
+            z0 = self.gear(g)[2]
+            yield from self._shape(self.palm(), _pinch(rim + self.cfg.preshape), ticks=15)
+            level = _rotvec(PALM_DOWN @ self._rot.T)  # back to palm-down from any tilt an insertion left
+            yield from self._move(self._grasp_point(g) + [0, 0, self.cfg.hover], turn=level)
+            yield from self._move(self._grasp_point(g), speed=0.1)
+            yield from self._shape(self._grasp_point(g), _pinch(rim - self.cfg.squeeze), ticks=40)
+            self.log.append((g, "lift"))
+            yield from self._move(self.palm() + [0, 0, self.cfg.hover])
+            lifted = self.gear(g)[2] - z0 > self.cfg.hover / 2
+            if lifted and np.linalg.norm(self._tilt(g)) < self.cfg.max_tilt:
+                return True
+            self.log.append((g, "regrasp"))
+            if lifted:  # put it back down before letting go
+                yield from self._move(self.palm() - [0, 0, self.gear(g)[2] - z0], speed=0.1)
+            yield from self._release(g)
+        return False
 
     def _over_shaft(self, g: str, height: float) -> np.ndarray:
         """The palm position that puts ``g``'s axis on the believed shaft axis, its bottom ``height`` above its top."""
@@ -166,50 +206,107 @@ class GearExpert(Expert):
         target = np.array([*shaft, scene.PLATE_TOP + scene.SHAFT_LENGTH + height])
         return self.palm() + target - np.array([*self.gear(g)[:2], bottom])
 
-    def _insert(self, g: str) -> Iterator[ExpertCommand]:
+    def _tilt(self, g: str) -> np.ndarray:
+        """The rotation vector (world, rad) that would turn ``g``'s axis back to vertical."""
+        axis = self.sim.data.xmat[self.sim.model.body(g).id].reshape(3, 3)[:, 2]
+        axis = axis if axis[2] >= 0 else -axis
+        v = np.cross(axis, [0.0, 0.0, 1.0])
+        return v / max(np.linalg.norm(v), 1e-9) * np.arccos(np.clip(axis[2], -1.0, 1.0))
+
+    def _aim(self, g: str, shift: np.ndarray) -> Iterator[ExpertCommand]:
+        """Stand the gear upright (turning the palm by its tilt) and put it ``shift`` off the shaft, ``align`` above."""
+        for _ in range(2):  # the grasp lets the gear turn and slide: re-aim from where it really is
+            yield from self._move(self.palm(), speed=0.05, settle=10, turn=self._tilt(g))
+            yield from self._move(self._over_shaft(g, self.cfg.align) + shift, speed=0.05, settle=10)
+
+    def _held(self, g: str) -> bool:
+        """Whether ``g`` is still in the pinch (near the palm) and upright within ``max_tilt``."""
+        near = np.linalg.norm(self.gear(g) - self.palm()) < 0.1
+        return bool(near and np.linalg.norm(self._tilt(g)) < self.cfg.max_tilt)
+
+    def _insert(self, g: str) -> Generator[ExpertCommand, None, str]:
+        """Carry ``g`` over its shaft and search for the seat: ``seated``, ``dropped`` or ``gave_up``."""
         self.log.append((g, "carry"))
         yield from self._move(self._over_shaft(g, self.cfg.carry))
-        for _ in range(3):  # the grasp shifts the gear: re-aim at the shaft from where the gear really is
-            yield from self._move(self._over_shaft(g, self.cfg.align), speed=0.05, settle=15)
         self.log.append((g, "insert"))
-        start = self.palm()
         for k in range(self.cfg.search_tries):
             r = self.cfg.spiral_step * np.sqrt(k)
             shift = r * np.array([np.cos(k * GOLDEN_ANGLE), np.sin(k * GOLDEN_ANGLE), 0.0])
-            yield from self._move(start + shift, speed=0.05, settle=10)
-            outcome = yield from self._descend(g, start + shift)
-            if outcome == "seated":
+            yield from self._aim(g, shift)
+            outcome = yield from self._descend(g, self.palm())
+            if outcome == "seated" and self._on_shaft(g):
                 self.log.append((g, "seated"))
-                return
+                return "seated"
+            if not self._held(g):
+                self.log.append((g, "dropped"))
+                return "dropped"
             self.log.append((g, "jam"))
-            yield from self._move(start + shift, speed=0.05, settle=5)
+            yield from self._move(self.palm() + [0, 0, 0.004], speed=0.05, settle=5)
         self.log.append((g, "gave_up"))
+        return "gave_up"
+
+    def _on_shaft(self, g: str) -> bool:
+        """Whether ``g``'s axis is within the clearance plus 1 mm of its shaft's."""
+        shaft = np.array(scene.SHAFT_XY[scene.GEAR_NAMES.index(g)])
+        return bool(np.linalg.norm(self.gear(g)[:2] - shaft) <= scene.CLEARANCE + 0.001)
 
     def _descend(self, g: str, top: np.ndarray) -> Iterator[ExpertCommand]:
-        """Down from ``top`` at the insertion speed until the gear seats (``seated``) or meets resistance (``jam``)."""
+        """Down from ``top`` at the insertion speed until the gear seats (``seated``) or meets resistance (``jam``).
+
+        Resistance is the palm force or the pad-load change over a baseline that follows each signal slowly
+        (``baseline_rate`` per tick), so the drift of a free descent never reads as contact; resistance within
+        ``seat_depth`` of the plate is the gear bottoming out, a seat.
+        """
         assert self._state is not None
-        tau0, pads0 = self._state.force[emb.ARM_DOF :].copy(), self.pad_load()
-        depth = scene.SHAFT_LENGTH + self.cfg.align + 0.003
+        tau0 = self._state.force[emb.ARM_DOF :].copy()
+        base = np.array([0.0, self.pad_load()])
+        depth = scene.SHAFT_LENGTH + self.cfg.align + 0.006
         goal = top.copy()
         for _ in range(int(depth / (self.cfg.descend_speed * DT))):
             goal[2] -= self.cfg.descend_speed * DT
             yield self._command(goal, integrate=np.array([1.0, 1.0, 0.0]))
             bottom = self.gear(g)[2] - get_gear(g).height / 2 - scene.PLATE_TOP
-            force, pads = self.palm_force(tau0), abs(self.pad_load() - pads0)
+            raw = np.array([self.palm_force(tau0), self.pad_load()])
+            force, pads = raw[0] - base[0], abs(raw[1] - base[1])
             self.trace.append((bottom, force, pads))
-            if bottom <= 0.0015:
+            if bottom <= self.cfg.seat_depth / 2:
                 return "seated"
             if force > self.cfg.jam_force or pads > self.cfg.jam_tactile:
-                return "jam"
-        return "jam"
+                return "seated" if bottom <= self.cfg.seat_depth else "jam"
+            base += self.cfg.baseline_rate * (raw - base)
+        return "seated" if bottom <= self.cfg.seat_depth else "jam"
 
     def _release(self, g: str) -> Iterator[ExpertCommand]:
         self.log.append((g, "release"))
         here = self.palm()
-        yield from self._close(here, 0.0, ticks=20)
+        yield from self._shape(here, _pinch(get_gear(g).radius + TIP_RADIUS + self.cfg.preshape), ticks=20)
         yield from self._move(here + [0, 0, 0.10])
 
 
-def _synergy(scale: float) -> np.ndarray:
-    """``[22]`` right-hand targets: ``scale`` times the cupping posture (0 = flat)."""
-    return np.array([scale * sim_hand.DEFAULT_GRASP[s] for s in emb.HAND_JOINT_SUFFIXES])
+def _pinch(half_aperture: float) -> np.ndarray:
+    """``[22]`` right-hand targets of the tripod pinch (:func:`sim.hand.pinch`) at ``half_aperture`` m."""
+    shape = sim_hand.pinch(half_aperture)
+    return np.array([shape[s] for s in emb.HAND_JOINT_SUFFIXES])
+
+
+def _rotation(v: np.ndarray) -> np.ndarray:
+    """``[3, 3]`` rotation about ``v``'s direction by ``|v|`` rad (Rodrigues)."""
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]]) / angle
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def _rotvec(rot: np.ndarray) -> np.ndarray:
+    """The rotation vector (axis times angle, rad) of ``[3, 3]`` ``rot`` (angles below pi)."""
+    angle = float(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1.0, 1.0)))
+    if angle < 1e-9:
+        return np.zeros(3)
+    w = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
+    return w / (2 * np.sin(angle)) * angle
+
+
+def _open() -> np.ndarray:
+    """``[22]`` right-hand targets, flat."""
+    return np.zeros(len(emb.HAND_JOINT_SUFFIXES))

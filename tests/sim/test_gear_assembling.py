@@ -9,7 +9,7 @@ import pytest
 from sim.objects import get_gear
 from sim.scenes import gears as scene
 from sim.tasks.base import joint_targets
-from sim.tasks.gear_assembling import GearAssembling, insertion_depth, seat_height
+from sim.tasks.gear_assembling import GearAssembling, gear_pose, insertion_depth, seat_height
 from sim.tasks.gear_expert import GearExpert, GearExpertConfig
 
 
@@ -87,3 +87,34 @@ def test_misaligned_insertion_is_stopped_by_force_not_geometry(task: GearAssembl
             break
     assert deepest < 0.001
     assert ("gear_small", "jam") in expert.log or task.gears_seated() == 1, expert.log
+
+
+def test_pinch_lifts_a_gear_upright(task: GearAssembling) -> None:
+    """The top-down pinch picks the small gear off the table without tipping it (axis within the tilt limit)."""
+    task.reset(0)
+    expert = GearExpert(task.sim, GearExpertConfig(order=("gear_small",)))
+    z0 = expert.gear("gear_small")[2]
+    q = task.sim.data.ctrl[:63].copy()
+    for k in range(400):
+        q = joint_targets(q, expert.act(task.sim.state(), k))
+        task.sim.step(q, 10)
+        if ("gear_small", "carry") in expert.log:
+            break
+    _, axis = gear_pose(task.sim.model, task.sim.data, "gear_small")
+    assert expert.gear("gear_small")[2] - z0 > 0.05 and axis[2] > 0.95, (expert.log, axis)
+
+
+def test_expert_seats_a_gear(task: GearAssembling) -> None:
+    """One seed of the full expert: the first gear goes onto its shaft and stays there after the release."""
+    task.reset(0)
+    expert = GearExpert(task.sim, GearExpertConfig(order=("gear_small",)))
+    q = task.sim.data.ctrl[:63].copy()
+    for k in range(700):
+        q = joint_targets(q, expert.act(task.sim.state(), k))
+        task.sim.step(q, 10)
+        if ("gear_small", "release") in expert.log:
+            break
+    for k in range(50):  # the hand opens and rises
+        q = joint_targets(q, expert.act(task.sim.state(), k))
+        task.sim.step(q, 10)
+    assert ("gear_small", "seated") in expert.log and task.gears_seated() == 1, expert.log
