@@ -188,3 +188,70 @@ def get_gear(name: str) -> GearSpec:
         UnknownNameError: no gear has that name (a ``KeyError``); the message offers the closest.
     """
     return lookup(GEARS, name, "gear")
+
+
+@dataclass(frozen=True)
+class ChargerSpec:
+    """A wall charger for ``charger``: a box body with two flat blade prongs out of its ``-y`` face.
+
+    Its frame sits at the body's centre; the prongs run along ``-y`` and sit side by side along ``x``.
+
+    Attributes:
+        name: registry key (also the body and free joint name).
+        body_half: ``(x, y, z)`` half sizes of the body box, m.
+        prong_half: ``(x, y, z)`` half sizes of one blade: thickness, length, width, m.
+        prong_pitch: centre distance between the two blades along ``x``, m.
+        prong_z: height of the blades' centres in the charger frame, m (below the centre: room for the hand).
+        mass: kg (the body's; the prongs are light metal and folded into it).
+        friction: sliding friction of the plastic body.
+        prong_friction: sliding friction of the blades.
+        rgba: colour of the body.
+    """
+
+    name: str = "charger"
+    body_half: tuple[float, float, float] = (0.025, 0.020, 0.025)
+    prong_half: tuple[float, float, float] = (0.001, 0.008, 0.003)
+    prong_pitch: float = 0.0127
+    prong_z: float = -0.006
+    mass: float = 0.06
+    friction: float = 1.0
+    prong_friction: float = 0.5
+    rgba: str = "0.93 0.93 0.9 1"
+
+    @property
+    def prong_x(self) -> tuple[float, float]:
+        """The two blades' centres along ``x`` in the charger frame, m."""
+        return (-self.prong_pitch / 2, self.prong_pitch / 2)
+
+    @property
+    def prong_length(self) -> float:
+        return 2 * self.prong_half[1]
+
+    @property
+    def tip_y(self) -> float:
+        """Where the blade tips sit along the charger's ``y``, m (negative: the prongs point along ``-y``)."""
+        return -self.body_half[1] - self.prong_length
+
+
+CHARGER: Final = ChargerSpec()
+
+
+def charger_body(spec: ChargerSpec, pos: str) -> str:
+    """MJCF body with a free joint named ``spec.name``: the body box and its two blade prongs (all collide)."""
+    bx, by, bz = spec.body_half
+    px, py, pz = spec.prong_half
+    f = f'friction="{spec.friction:.4g} {0.01 * spec.friction:.4g} {0.0002 * spec.friction:.4g}"'
+    fp = f'friction="{spec.prong_friction:.4g} {0.01 * spec.prong_friction:.4g} 0.0001"'
+    prongs = "".join(
+        f'<geom name="{spec.name}_prong{i}" class="object" type="box" pos="{x:.5g} {-by - py:.5g} {spec.prong_z:.5g}" '
+        f'size="{px:.5g} {py:.5g} {pz:.5g}" rgba="0.8 0.7 0.35 1" {fp}/>'
+        for i, x in enumerate(spec.prong_x)
+    )
+    m = spec.mass
+    ixx, iyy, izz = (m * (a * a + b * b) / 3 for a, b in ((by, bz), (bx, bz), (bx, by)))  # box: m (a² + b²) / 3
+    return (
+        f'<body name="{spec.name}" pos="{pos}"><freejoint name="{spec.name}"/>'
+        f'<inertial pos="0 0 0" mass="{m:.6g}" diaginertia="{ixx:.6g} {iyy:.6g} {izz:.6g}"/>'
+        f'<geom name="{spec.name}_body" class="object" type="box" size="{bx:.5g} {by:.5g} {bz:.5g}" '
+        f'rgba="{spec.rgba}" {f}/>{prongs}</body>'
+    )

@@ -30,7 +30,7 @@ class TaskInfo:
         copilot_hand: the hand the VLA trigger hands to IMCopilot (``left``/``right``), or None.
         skill, axis: the IMCopilot skill and axis that hand gets.
         success: ``lift`` (an object rose >= 5 cm), ``rotate`` (turned >= 2π, no drop), ``gears`` (all three
-            gears seated), or None (not judged).
+            gears seated), ``charger`` (prongs >= 8 mm deep in the strip), or None (not judged).
         max_steps: the step limit of one episode at the control rate.
         metrics: the task metrics a backend reports for it (names only).
     """
@@ -59,13 +59,19 @@ class TaskInfo:
             return abs(metrics["rotation_rad"]) >= 2 * math.pi and not metrics.get("dropped", 0.0)
         if self.success == "gears" and "gears_seated" in metrics:
             return metrics["gears_seated"] >= GEARS
+        if self.success == "charger" and "insertion_depth_m" in metrics:
+            return metrics["insertion_depth_m"] >= CHARGER_INSERTED_M
         return None
 
 
 GEARS = 3
 """Gears of ``gear_assembling``, each to be seated on its own shaft."""
 
+CHARGER_INSERTED_M = 0.008
+"""A ``charger`` success: both prongs at least this deep in the strip's slots."""
+
 _LIFT = ("max_object_lift_m",)
+_CHARGER = ("insertion_depth_m", "max_insertion_depth_m", "grasped", "lifted", "aligned", "inserted")
 _GEARS = ("gears_seated", "gear_small_depth_m", "gear_medium_depth_m", "gear_large_depth_m")
 _ROTATE = ("rotation_rad", "dropped")
 
@@ -91,6 +97,17 @@ TASKS: Mapping[str, TaskInfo] = MappingProxyType(
             ),  # fmt: skip
             TaskInfo(
                 "gear_assembling", "gears", ("put each gear on its shaft",), None, "hold", "z+", "gears", 3000, _GEARS
+            ),  # fmt: skip
+            TaskInfo(
+                "charger_plugging",
+                "charger",
+                ("plug the charger into the power strip",),
+                None,
+                "hold",
+                "z+",
+                "charger",
+                1500,
+                _CHARGER,
             ),  # fmt: skip
             TaskInfo("idle", "tabletop", (), None, "hold", "z+", None, 500),
         )

@@ -1,4 +1,4 @@
-"""Scene registry: ``tabletop``, ``gears`` and ``inhand/{pingpong,tennis,apple}``.
+"""Scene registry: ``tabletop``, ``gears``, ``charger`` and ``inhand/{pingpong,tennis,apple}``.
 
 spec = get_scene("inhand/apple"); model = mujoco.MjModel.from_xml_string(spec.xml())
 """
@@ -16,6 +16,7 @@ import numpy as np
 from services.common.names import lookup
 from sim.objects import get_object
 from sim.scenes import inhand
+from sim.scenes.charger import charger_xml, reset_charger
 from sim.scenes.gears import gears_xml, reset_gears
 from sim.scenes.tabletop import reset_tabletop, tabletop_xml
 
@@ -53,6 +54,7 @@ def _inhand_reset(obj: str) -> Callable[[mujoco.MjModel, mujoco.MjData, np.rando
 SCENES: Final[dict[str, SceneSpec]] = {
     "tabletop": SceneSpec("tabletop", tabletop_xml, reset_tabletop),
     "gears": SceneSpec("gears", gears_xml, reset_gears),
+    "charger": SceneSpec("charger", charger_xml, reset_charger),
     **{
         f"inhand/{o}": SceneSpec(f"inhand/{o}", functools.partial(inhand.inhand_xml, o), _inhand_reset(o), obj=o)
         for o in ("pingpong", "tennis", "apple")
