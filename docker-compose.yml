@@ -8,6 +8,9 @@ x-common-env: &common-env
   REDIS_URL: ${REDIS_URL:-redis://:${REDIS_PASSWORD:-}@redis:6379/0}
   DEXMODE_LOG_FORMAT: ${DEXMODE_LOG_FORMAT:-json}
   OMP_NUM_THREADS: ${OMP_NUM_THREADS:-1}
+  # TLS on every gRPC surface when set: a directory with ca.pem, cert.pem, key.pem (`dexmode tls init`),
+  # mounted at the same path in every container (see README)
+  DEXMODE_TLS_DIR: ${DEXMODE_TLS_DIR:-}
 
 services:
   redis:

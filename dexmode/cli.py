@@ -63,6 +63,7 @@ _MOUNTS: list[tuple[str, str, str, str, str]] = [
     ("root", "vla", "services.vla_server.cli", "ping_app", "VLA client tools."),
     ("root", "copilot", "services.copilot_server.cli", "ping_app", "Copilot client tools."),
     ("train", "copilot", "services.copilot_server.cli", "train_app", "Train an IMCopilot skill."),
+    ("train", "vla", "services.vla_server.training.cli", "app", "Train MoDE-VLA on a LeRobotDataset."),
     ("train", "copilot-experts", "services.copilot_server.cli", "experts_app", "Join per-object copilot runs."),
     ("eval", "copilot", "services.copilot_server.cli", "eval_app", "Evaluate IMCopilot skills."),
     ("dataset", "export", "services.common.datasets.cli", "app", "Export episodes to a LeRobotDataset v3.0."),
@@ -110,6 +111,27 @@ def demo(
 
     _setup_logging()
     raise typer.Exit(run_demo(out=out, seconds=seconds, mode="synthetic" if synthetic else "autonomous"))
+
+
+tls_app = typer.Typer(pretty_exceptions_show_locals=False, help="TLS for every gRPC surface.", no_args_is_help=True)
+app.add_typer(tls_app, name="tls")
+
+
+@tls_app.command("init")
+def tls_init(
+    directory: Annotated[Path, typer.Argument(help="Where ca.pem, cert.pem and key.pem go (DEXMODE_TLS_DIR).")],
+    host: Annotated[
+        list[str] | None, typer.Option("--host", help="Names the server certificate is valid for (repeat).")
+    ] = None,
+    days: Annotated[int, typer.Option(help="Validity in days.")] = 365,
+) -> None:
+    """Make a private CA and one server certificate; then set DEXMODE_TLS_DIR to the directory everywhere."""
+    from services.common.tls import DEFAULT_HOSTS, make_pki
+
+    if directory.exists() and any((directory / n).exists() for n in ("ca.pem", "cert.pem", "key.pem")):
+        _fail(f"{directory} already holds TLS files; remove them or pick another directory")
+    out = make_pki(directory, tuple(host) if host else DEFAULT_HOSTS, days)
+    typer.echo(f"wrote {out}/ca.pem, cert.pem, key.pem; export DEXMODE_TLS_DIR={out.resolve()}")
 
 
 @health_app.command("grpc")

@@ -13,7 +13,9 @@ def grpc_serving(target: str, timeout: float = 2.0, service: str = "") -> bool:
     import grpc
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-    with grpc.insecure_channel(target) as channel:
+    from services.common.tls import load_tls, open_channel
+
+    with open_channel(target, (), load_tls()) as channel:
         stub = health_pb2_grpc.HealthStub(channel)
         try:
             reply = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=timeout)

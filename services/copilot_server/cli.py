@@ -218,7 +218,9 @@ def ping(
     report: dict[str, object] = {"target": target}
     token = os.environ.get("DEXMODE_COPILOT_TOKEN") or None
     try:
-        with grpc.insecure_channel(target) as ch:
+        from services.common.tls import load_tls, open_channel
+
+        with open_channel(target, (), load_tls()) as ch:
             resp = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(service=""), timeout=timeout)
             report["health"] = health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
         with CopilotClient(target, timeout=timeout, token=token) as client:

@@ -23,6 +23,7 @@ import grpc
 
 from services.common.errors import DexmodeError, NotFoundError, UnavailableError, ValidationError
 from services.common.proto_gen.dexmode.v1 import copilot_pb2, copilot_pb2_grpc
+from services.common.tls import load_tls, open_channel
 from services.common.types import HandCommand, HandObservation
 
 _CLOSE = object()
@@ -82,7 +83,7 @@ class CopilotClient:
         token = os.environ.get(TOKEN_ENV) if token is None else token
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
         options = [("grpc.lb_policy_name", "round_robin"), ("grpc.enable_retries", 1)]
-        self._channel = grpc.insecure_channel(target, options=options)
+        self._channel = open_channel(target, options, load_tls())
         self._stub = copilot_pb2_grpc.CopilotServiceStub(self._channel)
 
     def list_skills(self) -> list[SkillInfo]:

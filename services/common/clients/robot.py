@@ -26,6 +26,7 @@ import grpc
 from services.common.clients.teleop_stream import TeleopStream
 from services.common.errors import ConflictError, DexmodeError, NotFoundError, UnavailableError, ValidationError
 from services.common.proto_gen.dexmode.v1 import robot_pb2_grpc
+from services.common.tls import load_tls, open_channel
 
 DEFAULT_REST_URL = "http://127.0.0.1:8080"
 DEFAULT_GRPC_TARGET = "127.0.0.1:50071"
@@ -142,7 +143,7 @@ class RobotGatewayClient:
         if self.grpc_target is None:
             raise UnavailableError("this client has no Teleop gRPC target")
         if self._channel is None:
-            self._channel = grpc.insecure_channel(self.grpc_target)
+            self._channel = open_channel(self.grpc_target, (), load_tls())
         return robot_pb2_grpc.RobotGatewayServiceStub(self._channel)
 
     def teleop(self, timeout: float | None = None, buffer: int = 256) -> TeleopStream:

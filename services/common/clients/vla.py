@@ -27,6 +27,7 @@ import numpy as np
 
 from services.common.codec import encode_tensor
 from services.common.proto_gen.dexmode.v1 import vla_pb2, vla_pb2_grpc
+from services.common.tls import load_tls, open_channel
 from services.common.types import ActionChunk, Observation
 from services.common.vla_values import VlaMetadata, synthetic_observation
 
@@ -114,7 +115,7 @@ def make_request(
 class _Base:
     """What the blocking and the asyncio client share; each supplies its channel factory."""
 
-    _make_channel: Any  # grpc.insecure_channel | grpc.aio.insecure_channel
+    _aio: bool = False
 
     def __init__(
         self,
@@ -134,7 +135,7 @@ class _Base:
         self.robot_id = robot_id
         token = os.environ.get(TOKEN_ENV) if token is None else token
         self._metadata: Sequence[tuple[str, str]] = (("authorization", f"Bearer {token}"),) if token else ()
-        self._channel = type(self)._make_channel(self.target, options=channel_options(max_message_bytes))
+        self._channel = open_channel(self.target, channel_options(max_message_bytes), load_tls(), aio=self._aio)
         self._stub = vla_pb2_grpc.VlaServiceStub(self._channel)
 
     def _request(
@@ -167,8 +168,6 @@ class VlaClient(_Base):
         token: bearer token; None reads ``$DEXMODE_VLA_TOKEN``, "" sends none.
         image_encoding: ``raw`` (RGB8) or ``jpeg`` on the wire.
     """
-
-    _make_channel = staticmethod(grpc.insecure_channel)
 
     def _call(self, method: Any, request: Any, timeout: float | None) -> Any:
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
@@ -221,7 +220,7 @@ class VlaClient(_Base):
 class AsyncVlaClient(_Base):
     """``asyncio`` twin of :class:`VlaClient` (for the gateways' event loops)."""
 
-    _make_channel = staticmethod(grpc.aio.insecure_channel)
+    _aio = True
 
     async def _call(self, method: Any, request: Any, timeout: float | None) -> Any:
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)

@@ -27,6 +27,7 @@ from services.common.grpc_server.interceptors import (
     ErrorMappingInterceptor,
     TokenAuthInterceptor,
 )
+from services.common.tls import add_port, load_tls
 
 log = logging.getLogger(__name__)
 
@@ -91,7 +92,7 @@ class GrpcServer:
         for name in self._services:
             await self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
         reflection.enable_server_reflection([*service_names, HEALTH_SERVICE, REFLECTION_SERVICE], self.server)
-        self.port = self.server.add_insecure_port(f"{self.options.host}:{self.options.port}")
+        self.port = add_port(self.server, f"{self.options.host}:{self.options.port}", load_tls())
         if self.port == 0:
             raise OSError(f"could not bind {self.options.host}:{self.options.port}")
         await self.server.start()

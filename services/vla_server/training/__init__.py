@@ -1,1 +1,5 @@
-"""Training data and loops for MoDE-VLA (the demo checkpoint: scripted tabletop episodes)."""
+"""Training MoDE-VLA.
+
+``dexmode train vla``: ``cli``, ``setup``, ``lerobot_data``, ``recipe``, ``trainer``, ``records``. The demo
+checkpoint: ``demo_checkpoint``, ``scripted``.
+"""
