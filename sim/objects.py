@@ -212,7 +212,7 @@ class ChargerSpec:
     body_half: tuple[float, float, float] = (0.025, 0.020, 0.025)
     prong_half: tuple[float, float, float] = (0.001, 0.008, 0.003)
     prong_pitch: float = 0.0127
-    prong_z: float = -0.006
+    prong_z: float = 0.0
     mass: float = 0.06
     friction: float = 1.0
     prong_friction: float = 0.5
@@ -254,4 +254,46 @@ def charger_body(spec: ChargerSpec, pos: str) -> str:
         f'<inertial pos="0 0 0" mass="{m:.6g}" diaginertia="{ixx:.6g} {iyy:.6g} {izz:.6g}"/>'
         f'<geom name="{spec.name}_body" class="object" type="box" size="{bx:.5g} {by:.5g} {bz:.5g}" '
         f'rgba="{spec.rgba}" {f}/>{prongs}</body>'
+    )
+
+
+@dataclass(frozen=True)
+class TubeSpec:
+    """A test tube for ``tubes``: one capsule (a round closed end and a rounded rim), drawn with a coloured rim.
+
+    Its frame sits at the tube's centre with ``+z`` toward the open end: the tube stands upright when its ``z``
+    points up, inverted when it points down.
+
+    Attributes:
+        name: registry key (also the body and free joint name).
+        radius: outer radius, m.
+        length: end to end, m.
+        mass: kg.
+        friction: sliding friction coefficient (glass).
+        rgba: colour of the glass.
+    """
+
+    name: str = "tube"
+    radius: float = 0.009
+    length: float = 0.10
+    mass: float = 0.015
+    friction: float = 1.0
+    rgba: str = "0.75 0.88 0.95 1"
+
+
+TUBE: Final = TubeSpec()
+
+
+def tube_body(spec: TubeSpec, pos: str, quat: str = "1 0 0 0") -> str:
+    """MJCF body with a free joint named ``spec.name``: a capsule along its ``z``, a red rim at the open ``+z`` end."""
+    r, h = spec.radius, spec.length / 2
+    f = f'friction="{spec.friction:.4g} {0.01 * spec.friction:.4g} {0.0002 * spec.friction:.4g}"'
+    m = spec.mass
+    ixx, izz = m * (3 * r * r + 4 * h * h) / 12, m * r * r / 2  # a solid cylinder of the tube's length
+    return (
+        f'<body name="{spec.name}" pos="{pos}" quat="{quat}"><freejoint name="{spec.name}"/>'
+        f'<inertial pos="0 0 0" mass="{m:.6g}" diaginertia="{ixx:.6g} {ixx:.6g} {izz:.6g}"/>'
+        f'<geom name="{spec.name}" class="object" type="capsule" size="{r:.5g} {h - r:.5g}" rgba="{spec.rgba}" {f}/>'
+        f'<geom class="object_visual" type="cylinder" pos="0 0 {h - r:.5g}" size="{r + 0.0008:.5g} 0.004" '
+        'rgba="0.85 0.15 0.1 1"/></body>'
     )

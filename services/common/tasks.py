@@ -30,7 +30,8 @@ class TaskInfo:
         copilot_hand: the hand the VLA trigger hands to IMCopilot (``left``/``right``), or None.
         skill, axis: the IMCopilot skill and axis that hand gets.
         success: ``lift`` (an object rose >= 5 cm), ``rotate`` (turned >= 2π, no drop), ``gears`` (all three
-            gears seated), ``charger`` (prongs >= 8 mm deep in the strip), or None (not judged).
+            gears seated), ``charger`` (prongs >= 8 mm deep in the strip), ``tube`` (the tube upright in
+            its target slot, released), or None (not judged).
         max_steps: the step limit of one episode at the control rate.
         metrics: the task metrics a backend reports for it (names only).
     """
@@ -61,6 +62,8 @@ class TaskInfo:
             return metrics["gears_seated"] >= GEARS
         if self.success == "charger" and "insertion_depth_m" in metrics:
             return metrics["insertion_depth_m"] >= CHARGER_INSERTED_M
+        if self.success == "tube" and "inserted" in metrics:
+            return metrics["inserted"] >= 1.0
         return None
 
 
@@ -71,6 +74,7 @@ CHARGER_INSERTED_M = 0.008
 """A ``charger`` success: both prongs at least this deep in the strip's slots."""
 
 _LIFT = ("max_object_lift_m",)
+_TUBE = ("picked", "handed_over", "inserted", "tube_tilt_rad", "tube_slot_offset_m", "tube_seat_height_m")
 _CHARGER = ("insertion_depth_m", "max_insertion_depth_m", "grasped", "lifted", "aligned", "inserted")
 _GEARS = ("gears_seated", "gear_small_depth_m", "gear_medium_depth_m", "gear_large_depth_m")
 _ROTATE = ("rotation_rad", "dropped")
@@ -108,6 +112,17 @@ TASKS: Mapping[str, TaskInfo] = MappingProxyType(
                 "charger",
                 1500,
                 _CHARGER,
+            ),  # fmt: skip
+            TaskInfo(
+                "tube_rearranging",
+                "tubes",
+                ("move the tube from the rack to the target slot, upright",),
+                None,
+                "hold",
+                "z+",
+                "tube",
+                1500,
+                _TUBE,
             ),  # fmt: skip
             TaskInfo("idle", "tabletop", (), None, "hold", "z+", None, 500),
         )
