@@ -65,10 +65,33 @@ def torch_dtype(name: str, device: str) -> torch.dtype:
 
 
 def tokenizer_path(checkpoint: str | None) -> str | None:
-    """A SentencePiece/tokenizer file shipped beside the checkpoint, if any."""
+    """The tokenizer file a checkpoint was trained with, or None for the byte tokenizer.
+
+    A checkpoint records its tokenizer (``extra.tokenizer``: ``{"kind": "byte"}`` or ``{"kind":
+    "sentencepiece", "file": ...}``); one without a record uses a ``tokenizer.model`` beside it if there is one.
+
+    Raises:
+        NotFoundError: the recorded file is missing, or a checkpoint with a vocabulary larger than the byte
+            tokenizer's has no tokenizer at all (its prompts would be garbage).
+    """
+    import json
+
+    from services.common.errors import NotFoundError
+    from services.vla_server.model.hub_import import find_tokenizer
+    from services.vla_server.model.tokenizer import ByteTokenizer
+
     if not checkpoint:
         return None
-    for name in ("tokenizer.model", "tokenizer.json"):
-        if (Path(checkpoint) / name).exists():
-            return str(Path(checkpoint) / name)
-    return None
+    doc = json.loads((Path(checkpoint) / "config.json").read_text())
+    record = (doc.get("extra") or {}).get("tokenizer")
+    if record is not None:
+        if record.get("kind") == "byte":
+            return None
+        path = Path(checkpoint) / str(record.get("file", ""))
+        if not path.is_file():
+            raise NotFoundError(f"{checkpoint}: trained with tokenizer {record.get('file')!r}, which is not there")
+        return str(path)
+    found = find_tokenizer(checkpoint)
+    if found is None and int(doc["model"].get("vocab_size", 0)) > ByteTokenizer.vocab_size:
+        raise NotFoundError(f"{checkpoint}: no tokenizer.model for its {doc['model']['vocab_size']}-token vocabulary")
+    return str(found) if found else None

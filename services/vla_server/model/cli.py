@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import typer
 
@@ -54,24 +55,38 @@ def info(
 
 @app.command("import-lerobot")
 def import_lerobot(
-    weights: str = typer.Argument(..., help="LeRobot PI0 model.safetensors"),
+    source: str = typer.Argument(..., help="LeRobot pi0 weights: model.safetensors, or a Hub directory (shards)"),
     out: str = typer.Argument(..., help="checkpoint directory to write"),
     preset: str = typer.Option("paper", "--preset"),
+    tokenizer: str = typer.Option(
+        None, help="PaliGemma tokenizer.model (default: the one in SOURCE); required for a preset with its vocab"
+    ),
 ) -> None:
     """Convert published pi0 weights (LeRobot layout) into a MoDE-VLA checkpoint (MoDE from scratch)."""
-    from safetensors.torch import load_file
-
+    from services.common.errors import DexmodeError
     from services.vla_server.model.checkpoint import save_checkpoint
     from services.vla_server.model.config import get_preset
+    from services.vla_server.model.hub_import import copy_tokenizer, find_tokenizer, load_weights
     from services.vla_server.model.lerobot_import import WeightImportError, import_lerobot_pi0
 
     try:
-        model, report = import_lerobot_pi0(load_file(weights), get_preset(preset))
-    except WeightImportError as e:
-        typer.echo(str(e), err=True)
+        cfg = get_preset(preset)
+        tok = find_tokenizer(tokenizer, source)
+        if tokenizer and tok is None:
+            raise DexmodeError(f"--tokenizer {tokenizer}: not a tokenizer.model file")
+        if tok is None and cfg.vocab_size > 259:
+            raise DexmodeError(f"{source} ships no tokenizer.model and preset {preset!r} needs one: pass --tokenizer")
+        model, report = import_lerobot_pi0(load_weights(source), cfg)
+        Path(out).mkdir(parents=True, exist_ok=True)
+        record = copy_tokenizer(tok, out)
+        save_checkpoint(
+            model, out, extra={"imported_from": str(source), "padding": report.padding, "tokenizer": record}
+        )
+    except (WeightImportError, DexmodeError) as e:
+        typer.echo(f"error: {e}", err=True)
         raise typer.Exit(1) from None
-    save_checkpoint(model, out, extra={"imported_from": weights, "padding": report.padding})
     typer.echo(f"mapped {report.mapped} tensors, ignored {report.ignored}, fresh MoDE tensors {len(report.fresh)}")
+    typer.echo(f"tokenizer: {record['kind']}" + (f" ({record['file']})" if "file" in record else ""))
     for k, v in report.padding.items():
         typer.echo(f"  {k}: {v}")
 

@@ -59,11 +59,12 @@ def save(
 ) -> Path:
     """Write a checkpoint (weights + config first, trainer state last: its presence marks it complete)."""
     from services.vla_server.model.checkpoint import save_checkpoint
+    from services.vla_server.model.hub_import import copy_tokenizer
 
     path = checkpoint_dir(out, step)
-    save_checkpoint(model, path, extra=extra)
-    if tokenizer:
-        shutil.copy(tokenizer, path / Path(tokenizer).name)
+    path.mkdir(parents=True, exist_ok=True)
+    record = copy_tokenizer(Path(tokenizer) if tokenizer else None, path)  # the tokenizer it was trained with
+    save_checkpoint(model, path, extra={**extra, "tokenizer": record})
     torch.save(trainer_state, path / (TRAINER_STATE + ".tmp"))
     (path / (TRAINER_STATE + ".tmp")).replace(path / TRAINER_STATE)
     done = sorted(p for p in (out / "checkpoints").glob("step-*") if (p / TRAINER_STATE).is_file())

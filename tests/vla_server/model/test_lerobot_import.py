@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from services.common.errors import NotFoundError
 from services.vla_server.model import ModelInputs, get_preset
 from services.vla_server.model.lerobot_import import (
     WeightImportError,
@@ -140,3 +141,66 @@ def test_cli_import_lerobot(tmp_path):
     assert res.exit_code == 0, res.output
     model = load_checkpoint(tmp_path / "ck")
     assert torch.equal(model.state_dict()["embed_tokens.weight"], sd[L + "embed_tokens.weight"])
+
+
+def _hub_dir(tmp_path, cfg, shards: int = 2, tokenizer: bool = True):
+    """A source in the Hub layout: sharded safetensors, model.safetensors.index.json, config.json, tokenizer."""
+    import json
+
+    from safetensors.torch import save_file
+
+    sd = {k: v.contiguous().clone() for k, v in synthetic_state_dict(cfg).items()}
+    names = sorted(sd)
+    src = tmp_path / "hub"
+    src.mkdir()
+    weight_map = {}
+    for i in range(shards):
+        part = names[i::shards]
+        fname = f"model-{i + 1:05d}-of-{shards:05d}.safetensors"
+        save_file({k: sd[k] for k in part}, str(src / fname))
+        weight_map |= dict.fromkeys(part, fname)
+    (src / "model.safetensors.index.json").write_text(json.dumps({"metadata": {}, "weight_map": weight_map}))
+    (src / "config.json").write_text(json.dumps({"type": "pi0"}))
+    if tokenizer:
+        (src / "tokenizer.model").write_bytes(b"not a real sentencepiece model, only carried")
+    return src, sd
+
+
+def test_hub_layout_imports_every_shard_copies_and_records_the_tokenizer(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from services.vla_server.loading import tokenizer_path
+    from services.vla_server.model import load_checkpoint
+    from services.vla_server.model.cli import app
+
+    cfg = get_preset("tiny")
+    src, sd = _hub_dir(tmp_path, cfg)
+    res = CliRunner().invoke(app, ["import-lerobot", str(src), str(tmp_path / "ck"), "--preset", "tiny"])
+    assert res.exit_code == 0, res.output
+    assert "tokenizer: sentencepiece (tokenizer.model)" in res.output
+    model = load_checkpoint(tmp_path / "ck")
+    assert torch.equal(model.state_dict()["embed_tokens.weight"], sd[L + "embed_tokens.weight"])
+    assert (tmp_path / "ck" / "tokenizer.model").read_bytes() == (src / "tokenizer.model").read_bytes()
+    record = json.loads((tmp_path / "ck" / "config.json").read_text())["extra"]["tokenizer"]
+    assert record["kind"] == "sentencepiece" and len(record["sha256"]) == 64
+    assert tokenizer_path(str(tmp_path / "ck")) == str(tmp_path / "ck" / "tokenizer.model")
+    (tmp_path / "ck" / "tokenizer.model").unlink()  # a checkpoint whose tokenizer went missing: an error, no fallback
+    with pytest.raises(NotFoundError, match="trained with tokenizer 'tokenizer.model'"):
+        tokenizer_path(str(tmp_path / "ck"))
+
+
+def test_a_missing_shard_or_a_preset_needing_a_tokenizer_is_a_one_line_error(tmp_path):
+    from typer.testing import CliRunner
+
+    from services.vla_server.model.cli import app
+
+    src, _ = _hub_dir(tmp_path, get_preset("tiny"), tokenizer=False)
+    ok = CliRunner().invoke(app, ["import-lerobot", str(src), str(tmp_path / "byte"), "--preset", "tiny"])
+    assert ok.exit_code == 0 and "tokenizer: byte" in ok.output  # tiny's own vocabulary: the byte tokenizer
+    needs = CliRunner().invoke(app, ["import-lerobot", str(src), str(tmp_path / "x"), "--preset", "paper"])
+    assert needs.exit_code == 1 and "pass --tokenizer" in needs.output and needs.output.count("\n") == 1
+    next(src.glob("model-00002-*.safetensors")).unlink()
+    gone = CliRunner().invoke(app, ["import-lerobot", str(src), str(tmp_path / "y"), "--preset", "tiny"])
+    assert gone.exit_code == 1 and "shards named by model.safetensors.index.json are missing" in gone.output
