@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed-stamp
 LOCK := requirements.lock
 # Where the lock's CPU torch wheel comes from when pip's own sources do not have it.
 TORCH_CPU_INDEX ?= https://download.pytorch.org/whl/cpu
-LOCK_EXTRAS := --extra sim --extra vla --extra copilot --extra gateway --extra teleop --extra dataset --extra dev
+LOCK_EXTRAS := --extra sim --extra vla --extra copilot --extra gateway --extra teleop --extra dataset --extra viewer --extra dev
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 

@@ -220,6 +220,40 @@ def _counts(counts: Mapping[str, Any]) -> str:
     return ", ".join(f"{k}={v}" for k, v in sorted(counts.items())) or "none"
 
 
+@episodes_app.command("view")
+def episodes_view(
+    episode_id: Annotated[str | None, typer.Argument(help="A logged episode (or use --dataset/--episode).")] = None,
+    out: Annotated[Path | None, typer.Option(help="The .rrd to write (default out/view/<episode>.rrd).")] = None,
+    dataset: Annotated[Path | None, typer.Option(help="An exported LeRobotDataset instead of the log.")] = None,
+    episode: Annotated[int | None, typer.Option(help="The dataset's episode_index (with --dataset).")] = None,
+    redis_url: RedisOpt = None,
+) -> None:
+    """Write an episode as a Rerun recording: every camera, joints and commands, forces, tactile, the trigger,
+    hand sources and MoE routing (open it with `rerun FILE.rrd`)."""
+    from services.common.errors import DexmodeError
+
+    if (episode_id is None) == (dataset is None) or (dataset is not None and episode is None):
+        _fail("give an episode id, or --dataset DIR with --episode N")
+    try:
+        import rerun  # noqa: F401
+    except ImportError:
+        _fail("the viewer needs rerun-sdk: pip install 'dexmode[viewer]'")
+    from dexmode.viewer import from_dataset, from_log, write_recording
+
+    try:
+        if dataset is not None:
+            assert episode is not None
+            view = from_dataset(dataset, episode)
+        else:
+            assert episode_id is not None
+            with _episode_reader(redis_url) as reader:
+                view = from_log(reader, episode_id)
+    except (DexmodeError, OSError, LookupError, ValueError, KeyError) as exc:
+        _fail(str(exc).strip("'\""))
+    path = write_recording(view, out or Path("out") / "view" / f"{view.name.replace('/', '_')}.rrd")
+    typer.echo(f"wrote {path} ({len(view.step)} ticks, cameras {sorted(view.jpegs) or sorted(view.rgb)}): rerun {path}")
+
+
 @episodes_app.command("delete")
 def episodes_delete(episode_id: str, redis_url: RedisOpt = None) -> None:
     """Delete an episode and all its streams (explicit; nothing else removes them)."""

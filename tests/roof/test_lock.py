@@ -15,7 +15,7 @@ from packaging.version import Version
 
 ROOT = Path(__file__).resolve().parents[2]
 LOCK = ROOT / "requirements.lock"
-LOCKED_EXTRAS = ("sim", "vla", "copilot", "gateway", "teleop", "dataset", "dev")
+LOCKED_EXTRAS = ("sim", "vla", "copilot", "gateway", "teleop", "dataset", "viewer", "dev")
 _PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s;\\]+)\s*(?:;\s*([^\\]+?))?\s*\\?$")
 
 
