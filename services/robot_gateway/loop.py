@@ -148,6 +148,7 @@ class ControlLoop:
 
     def _begin(self) -> None:
         with self.deps.backend_lock:
+            self.deps.backend.begin_episode(self.spec.task)
             state = self.deps.backend.reset(self.spec.seed)
             self._warm_up()
         self._last_state = state

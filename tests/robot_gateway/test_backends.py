@@ -88,3 +88,21 @@ def test_mujoco_renders_from_any_thread_one_episode_after_another() -> None:
             t.start()
             t.join()
         assert shapes == [(64, 64, 3), (64, 64, 3)]
+
+
+def test_the_mujoco_backend_runs_a_tasks_physics_and_reports_its_metrics() -> None:
+    from services.common.tasks import task_info
+
+    with make_backend("mujoco", backend_options("mujoco", scene="gears", clock="lockstep")) as b:
+        b.begin_episode("gear_assembling")
+        first = b.reset(seed=3)
+        for _ in range(3):
+            b.send_command(first.qpos)
+        m = b.task_metrics()
+        assert set(task_info("gear_assembling").metrics) <= set(m) and m["gears_seated"] == 0
+        assert task_info("gear_assembling").judge(m) is False
+        again = b.reset(seed=3)  # the task's own seeded reset
+        assert np.array_equal(first.qpos, again.qpos)
+        b.begin_episode("idle")  # a task without physics on this scene: the scene's own metrics only
+        b.reset(seed=0)
+        assert "gears_seated" not in b.task_metrics()

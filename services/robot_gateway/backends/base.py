@@ -138,6 +138,9 @@ class RobotBackend(abc.ABC):
             fut.set_exception(exc)
         return fut
 
+    def begin_episode(self, task: str) -> None:  # noqa: B027 (a hook: backends without task physics ignore it)
+        """Called before :meth:`reset` for an episode of ``task``; a sim backend loads the task's physics."""
+
     def task_metrics(self) -> dict[str, float]:
         """Named task measurements since the last reset (sim: object lift, in-hand rotation, drop); {} if none."""
         return {}

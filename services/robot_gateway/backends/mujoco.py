@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
@@ -63,6 +63,7 @@ class MujocoBackend(RobotBackend):
         self._objects = np.zeros(0, dtype=int)
         self._z0 = np.zeros(0)
         self._max_lift = 0.0
+        self._task: Any = None
         self._connected = False
 
     def connect(self) -> None:
@@ -101,8 +102,19 @@ class MujocoBackend(RobotBackend):
         s = self.sim.state()
         return RobotState(s.qpos, s.qvel, s.force, s.tactile, s.time)
 
+    def begin_episode(self, task: str) -> None:
+        """Load ``task``'s physics (``sim/tasks``: its reset, its metrics) when it has one on this scene."""
+        from services.common.tasks import task_info
+        from sim.tasks import task_classes
+
+        cls = task_classes().get(task)
+        self._task = cls(self.sim) if cls is not None and task_info(task).scene == self.scene else None
+
     def reset(self, seed: int = 0) -> RobotState:
-        self.sim.reset(seed)
+        if self._task is not None:
+            self._task.reset(seed)  # the task's randomized scene (the same seed, the same scene)
+        else:
+            self.sim.reset(seed)
         self._z0 = self.sim.data.xpos[self._objects, 2].copy()
         self._max_lift = 0.0
         return self._state()
@@ -114,6 +126,8 @@ class MujocoBackend(RobotBackend):
         lim = self.limits()
         sent = np.clip(np.asarray(target, dtype=np.float32), lim.lower, lim.upper)
         self.sim.step(sent, self.substeps)
+        if self._task is not None:
+            self._task.update()
         if self._objects.size:
             lift = float((self.sim.data.xpos[self._objects, 2] - self._z0).max())
             self._max_lift = max(self._max_lift, lift)
@@ -146,13 +160,16 @@ class MujocoBackend(RobotBackend):
         return fut
 
     def task_metrics(self) -> dict[str, float]:
-        """``max_object_lift_m`` (tabletop objects over their start height); in-hand: ``rotation_rad``, ``dropped``."""
+        """The episode's task metrics (``sim/tasks``) over the scene's own: ``max_object_lift_m`` (tabletop objects
+        over their start height); in-hand: ``rotation_rad``, ``dropped``."""
         out: dict[str, float] = {}
         if self._objects.size:
             out["max_object_lift_m"] = round(self._max_lift, 4)
         if self.sim.spec.obj is not None:
             out["rotation_rad"] = round(self.sim.rotation("z+"), 4)
             out["dropped"] = float(self.sim.dropped())
+        if self._task is not None:
+            out.update({k: round(float(v), 4) for k, v in self._task.metrics().items()})
         return out
 
     def info(self) -> dict[str, object]:
