@@ -66,6 +66,7 @@ _MOUNTS: list[tuple[str, str, str, str, str]] = [
     ("train", "vla", "services.vla_server.training.cli", "app", "Train MoDE-VLA on a LeRobotDataset."),
     ("train", "copilot-experts", "services.copilot_server.cli", "experts_app", "Join per-object copilot runs."),
     ("eval", "copilot", "services.copilot_server.cli", "eval_app", "Evaluate IMCopilot skills."),
+    ("eval", "vla", "dexmode.eval_vla", "app", "Evaluate a MoDE-VLA checkpoint on a task through the real stack."),
     ("dataset", "export", "services.common.datasets.cli", "app", "Export episodes to a LeRobotDataset v3.0."),
 ]
 _PARENTS: dict[str, typer.Typer] = {"root": app, "serve": serve_app}

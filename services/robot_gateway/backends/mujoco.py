@@ -170,6 +170,7 @@ class MujocoBackend(RobotBackend):
             out["dropped"] = float(self.sim.dropped())
         if self._task is not None:
             out.update({k: round(float(v), 4) for k, v in self._task.metrics().items()})
+            out["progress"] = round(float(self._task.progress()), 4)
         return out
 
     def info(self) -> dict[str, object]:
