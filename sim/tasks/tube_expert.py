@@ -1,83 +1,63 @@
-"""The scripted tube-rearranging operator: right hand picks and flips the tube, left hand takes it and inserts it.
+"""The scripted tube-rearranging operator: the right hand lifts the tube and turns it level, the left takes it,
+stands it upright and inserts it.
 
-The expert reads the sim (the tube's pose, the palm sites, joint torques and fingertip wrenches) and sends joint
-targets only. Each palm follows Cartesian waypoints by IK on its palm site every tick (:func:`sim.tasks.ik.
-solve_palm`, with an integral term against gravity sag); both arms' solves share one torso lean, pinned by
-:class:`PinnedTorso`, so the two chains never fight over the torso joints. The hands use the top-down tripod
-pinch (:func:`sim.hand.pinch`).
+Both hands hold the tube with the tripod pinch (:func:`sim.hand.pinch`) *across the fingertips*: the tube runs
+along the hand's ``y`` axis, index and middle on one side of it, the thumb on the other (:func:`~sim.tasks.
+tube_arms.side_frame`). The contacts are spread along the tube, so the grip resists turning about the fingers'
+axis too; a pinch with the tube along the palm normal lets it swing freely about the grip line. The half turn
+the tube needs (inverted to upright) is split into two quarter turns about the fingers' axis, one per hand, each
+between palm frames the arm reaches (palm beside the tube, palm down), so neither hand needs a palm-up pose.
 
-1. Right: pinch the inverted tube near its top (its closed end) and lift it out of the rack; a pick that leaves
-   it behind is redone.
-2. Right: carry it to the handover pose, turn the palm's fingers 45° toward the midline, then roll the palm
-   half a turn about the fingers' axis: the palm faces up, the tube stands on it upright (open end up).
-3. Left: pinch the tube near its open end from above; the right opens and retreats down and away.
-4. Left: carry the tube over the target slot, stand its axis vertical (turning the palm by the tube's observed
-   tilt), re-aim from where the tube really is, and descend slowly under a force guard: the vertical palm force
-   from the left arm's torques, ``f = -(J^T)^+ (tau - tau_0)``, and the pad-load change, each against a
-   baseline that follows slow drift. Resistance before the slot bottom is a jam: back off and try the next point
-   of a sunflower spiral around the slot's axis; resistance near the bottom is the seat. Then release.
+1. Right: palm facing the midline, fingers forward, pinch the inverted tube near its closed end (the hand above
+   the grip, clear of the rack) and lift it out; a pick that leaves it behind or tipped is redone.
+2. Right: carry it to the handover, turning palm-down: the tube lies level along ``+y``, open end toward the left.
+3. Left: palm down, pinch it near its open end from above; the right opens, rises and moves away.
+4. Left: turn palm-facing-right (a quarter turn about the fingers): the tube stands upright, open end up. Carry
+   it over the target slot, stand its axis vertical (turning the palm by the observed tilt), re-aim from where
+   the tube really is, and descend slowly under a force guard: the vertical palm force from the left arm's
+   torques, ``f = -(J^T)^+ (tau - tau_0)``, and the pad-load change, each against a baseline that follows slow
+   drift. Resistance before the slot bottom is a jam: back off and try the next point of a sunflower spiral
+   around the slot's axis; resistance near the bottom is the seat. Then release and back away.
 """
 
 from __future__ import annotations
 
 from collections.abc import Generator, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-import mujoco
 import numpy as np
 
 from services.common import embodiment as emb
-from services.common.teleop import TeleopTargets
 from sim import hand as sim_hand
 from sim.objects import TUBE
 from sim.scenes import tubes as scene
-from sim.simulator import SimState, Simulator
-from sim.tasks import ik
-from sim.tasks.base import Expert, ExpertCommand
+from sim.simulator import Simulator
+from sim.tasks.base import ExpertCommand
+from sim.tasks.tube_arms import DT, TwoPalms, pinch, rotvec, side_frame
 
-DT = 1.0 / emb.CONTROL_HZ
 GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
-PALM_DOWN = np.diag([1.0, -1.0, -1.0])
-"""The palm frame with the fingers along world +x and the palm facing down."""
 TIP_RADIUS = 0.009  # fingertip capsule radius, m: the pinch's tip sites stop this far outside the glass
-TORSO_PITCH = 0.2  # rad: the lean at which both palms reach the rack, the handover and a palm-up right hand
-
-
-@dataclass(frozen=True)
-class PinnedTorso:
-    """What :func:`~sim.tasks.ik.solve_palm` reads of a simulator (``model``, ``data``), with the torso pinned.
-
-    The model is a copy whose torso joint ranges are the single value ``lean``, so the solve's clipping keeps
-    the torso there and both arms' chains agree on it.
-    """
-
-    model: mujoco.MjModel
-    data: mujoco.MjData
-
-    @classmethod
-    def of(cls, sim: Simulator, lean: tuple[float, float]) -> PinnedTorso:
-        m = mujoco.MjModel.from_xml_string(sim.spec.xml())
-        for name, v in zip(ik.TORSO_LEAN, lean, strict=True):
-            m.jnt_range[m.joint(name).id] = (v, v)
-        return cls(m, sim.data)
+UP, LEVEL = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
 
 
 @dataclass(frozen=True)
 class TubeExpertConfig:
     """Geometry (m), speeds (m/s), forces (N) and timing of the scripted rearrangement."""
 
-    grasp_gap: float = 0.006  # palm face beyond the tube's end at a grasp
+    right_grip: float = 0.022  # the right's pinch centre this far along the axis from the closed end
+    left_grip: float = 0.024  # the left's pinch centre this far along the axis from the open end
+    standoff: float = 0.0  # the palm stops this much short of the pinch centre's depth (along its normal)
     preshape: float = 0.012  # pinch opened this far past the glass before it closes around it
     squeeze: float = 0.010  # pinch closed this far inside the glass
     pick_tries: int = 3
-    hover: float = 0.06
+    max_tilt: float = 0.5  # rad: a lifted tube tipped further than this from inverted is a failed pick
+    hover: float = 0.06  # the palm's approach distance before a grasp
     lift: float = 0.07  # the right palm rises this far after the pinch (the slot is 40 mm deep)
-    handover: tuple[float, float, float] = (0.37, -0.04, 0.90)  # right palm site at the handover
-    finger_yaw: float = np.pi / 4  # right fingers turned toward the midline before the roll
+    handover: tuple[float, float, float] = (0.38, -0.07, 0.95)  # right palm site at the handover
     carry: float = 0.03  # tube bottom above the rack top while carrying
     align: float = 0.005  # tube bottom above the rack top where an insertion try starts
     move_speed: float = 0.25
-    roll_speed: float = 0.08
+    turn_speed: float = 0.10  # palm path speed while a hand turns the held tube
     descend_speed: float = 0.015
     jam_force: float = 3.0
     jam_tactile: float = 2.0
@@ -89,203 +69,104 @@ class TubeExpertConfig:
     sag_gain: float = 0.15
 
 
-@dataclass
-class _Arm:
-    """One arm's command state: its IK chain, palm goal (position, frame), sag bias and hand targets."""
-
-    side: emb.Side
-    idx: np.ndarray
-    site: int
-    q: np.ndarray
-    goal: np.ndarray
-    rot: np.ndarray
-    hand: np.ndarray = field(default_factory=lambda: np.zeros(len(emb.HAND_JOINT_SUFFIXES)))
-    bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    integrate: np.ndarray = field(default_factory=lambda: np.ones(3))
-
-
-class TubeExpert(Expert):
+class TubeExpert(TwoPalms):
     """Rearranges the tube of ``sim``'s current episode into the target slot.
 
     Attributes:
-        log: one event per phase reached (``pick``, ``lifted``, ``regrasp``, ``flip``, ``handover``,
+        log: one event per phase reached (``pick``, ``lifted``, ``regrasp``, ``present``, ``handover``,
             ``carry``, ``jam``, ``seated``, ``gave_up``, ``dropped``, ``release``).
         trace: ``(tube bottom above the slot bottom m, palm force N, pad load change N)`` per insertion tick.
     """
 
+    cfg: TubeExpertConfig
+
     def __init__(self, sim: Simulator, cfg: TubeExpertConfig | None = None) -> None:
-        self.sim, self.cfg = sim, cfg or TubeExpertConfig()
         self.log: list[str] = []
         self.trace: list[tuple[float, float, float]] = []
-        self._view = PinnedTorso.of(sim, (0.0, TORSO_PITCH))
-        self.arms = {s: self._arm(s) for s in ("left", "right")}
-        self._state: SimState | None = None
-        self._script = self._run()
-        self._last: ExpertCommand | None = None
-
-    def _arm(self, side: emb.Side) -> _Arm:
-        idx, site = ik.chain_index(side), self.sim.model.site(ik.palm_site(side)).id
-        q = self.sim.data.ctrl[idx].copy()
-        q[1] = TORSO_PITCH
-        pos, rot = self.sim.data.site_xpos[site].copy(), self.sim.data.site_xmat[site].reshape(3, 3).copy()
-        return _Arm(side, idx, site, q, pos, rot)
-
-    def act(self, state: SimState, step: int) -> ExpertCommand:
-        self._state = state
-        self._last = next(self._script, self._last)
-        assert self._last is not None
-        return self._last
-
-    # --- reading the sim ---------------------------------------------------------------------
-
-    def palm(self, side: emb.Side) -> np.ndarray:
-        return self.sim.data.site_xpos[self.arms[side].site].copy()
-
-    def tube(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(centre [3], unit axis toward the open end [3])``."""
-        body = self.sim.model.body(TUBE.name).id
-        return self.sim.data.xpos[body].copy(), self.sim.data.xmat[body].reshape(3, 3)[:, 2].copy()
-
-    def tube_ends(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(upper end, lower end)`` of the tube's axis, whichever way it points."""
-        c, u = self.tube()
-        u = u if u[2] >= 0 else -u
-        return c + u * TUBE.length / 2, c - u * TUBE.length / 2
-
-    def palm_force(self, side: emb.Side, tau0: np.ndarray) -> float:
-        """Upward force on ``side``'s palm, N, from its arm's torques relative to ``tau0``."""
-        jac = np.zeros((3, self.sim.model.nv))
-        mujoco.mj_jacSite(self.sim.model, self.sim.data, jac, None, self.arms[side].site)
-        dofs = ik.chain_dofs(self.sim.model, emb.JOINT_NAMES[emb.arm_slice(side)])[1]
-        f, *_ = np.linalg.lstsq(jac[:, dofs].T, -(self._arm_torque(side) - tau0), rcond=None)
-        return float(f[2])
-
-    def _arm_torque(self, side: emb.Side) -> np.ndarray:
-        assert self._state is not None
-        return self._state.force[emb.ARM_DOF :] if side == "right" else self._state.force[: emb.ARM_DOF]
-
-    def pad_load(self, side: emb.Side) -> float:
-        """Sum of ``side``'s fingertip pad forces (``fz``), N."""
-        assert self._state is not None
-        tips = self._state.tactile[30:] if side == "right" else self._state.tactile[:30]
-        return float(tips.reshape(5, 6)[:, 2].sum())
-
-    # --- commanding ----------------------------------------------------------------------------
-
-    def _command(self) -> ExpertCommand:
-        """Targets that bring both palm sites to their goals (torso pinned), with both hands' targets."""
-        q = self.sim.data.ctrl[: emb.STATE_DIM].copy()
-        for arm in self.arms.values():
-            arm.bias += self.cfg.sag_gain * arm.integrate * (arm.goal - self.palm(arm.side))
-            goal = ik.PalmGoal(arm.goal + arm.bias, tuple(arm.rot[:, 0]), tuple(arm.rot[:, 2]))
-            arm.q = ik.solve_palm(self._view, arm.side, arm.q, goal, ik.IKConfig(iters=12))  # type: ignore[arg-type]
-            q[arm.idx] = arm.q
-            q[emb.hand_slice(arm.side)] = arm.hand
-        return ExpertCommand(TeleopTargets(arm=q[emb.ARM], hand=q[emb.HAND], body=q[emb.BODY]))
-
-    def _move(
-        self,
-        side: emb.Side,
-        goal: np.ndarray,
-        speed: float | None = None,
-        settle: int = 10,
-        turn: np.ndarray | None = None,
-    ) -> Iterator[ExpertCommand]:
-        """A straight path of ``side``'s palm goal to ``goal``, turning its frame by rotation vector ``turn``."""
-        arm = self.arms[side]
-        start, rot0 = arm.goal.copy(), arm.rot.copy()
-        turn = np.zeros(3) if turn is None else turn
-        dist = max(np.linalg.norm(goal - start), 0.05 * np.linalg.norm(turn))  # 0.05 m of path per radian
-        n = max(1, int(dist / ((speed or self.cfg.move_speed) * DT)))
-        for k in range(1, n + 1 + settle):
-            a = min(k / n, 1.0)
-            s = 3 * a * a - 2 * a**3
-            arm.rot = rotation(s * turn) @ rot0
-            arm.goal = start + s * (goal - start)
-            yield self._command()
-
-    def _shape(self, side: emb.Side, hand: np.ndarray, ticks: int = 30) -> Iterator[ExpertCommand]:
-        """Move ``side``'s hand targets linearly to ``hand`` over ``ticks`` while the palms hold (no sag integral)."""
-        arm = self.arms[side]
-        start, integrate = arm.hand.copy(), arm.integrate.copy()
-        arm.integrate = np.zeros(3)
-        for k in range(1, ticks + 1):
-            arm.hand = start + k / ticks * (hand - start)
-            yield self._command()
-        arm.integrate = integrate
-
-    def _hold(self, ticks: int) -> Iterator[ExpertCommand]:
-        for _ in range(ticks):
-            yield self._command()
-
-    # --- the script ----------------------------------------------------------------------------
+        super().__init__(sim, cfg or TubeExpertConfig())
 
     def _run(self) -> Iterator[ExpertCommand]:
-        if (yield from self._pick()) and (yield from self._flip()) and (yield from self._handover()):
+        if (yield from self._pick()) and (yield from self._present()) and (yield from self._handover()):
             outcome = yield from self._insert()
-            yield from self._release("left", 0.10)
             self.log.append(outcome)
+            yield from self._release()
         while True:
             yield self._command()
 
-    def _grasp_palm(self, side: emb.Side, rot: np.ndarray) -> np.ndarray:
-        """The palm site that puts ``side``'s pinch centre on the tube's axis, the palm face past its upper end."""
+    # --- grasping ------------------------------------------------------------------------------
+
+    def _on_axis(self, from_closed: float) -> np.ndarray:
+        """``[3]`` the point of the tube's axis ``from_closed`` m from its closed end."""
+        c, u = self.tube()
+        return c + u * (from_closed - TUBE.length / 2)
+
+    def _grip_palm(self, side: emb.Side, rot: np.ndarray, point: np.ndarray) -> np.ndarray:
+        """The palm site that puts ``side``'s pinch centre on ``point`` with the palm frame ``rot``."""
         cx, cy, cz = sim_hand.PINCH_CENTRE
-        local = np.array([cx, cy if side == "right" else -cy, cz])
-        top, _ = self.tube_ends()
-        return top + np.array([0.0, 0.0, self.cfg.grasp_gap - cz]) - rot @ local
+        return point - rot @ np.array([cx, cy if side == "right" else -cy, cz + self.cfg.standoff])
 
     def _open_pinch(self) -> np.ndarray:
         return pinch(TUBE.radius + TIP_RADIUS + self.cfg.preshape)
 
-    def _grasp(self, side: emb.Side, rot: np.ndarray) -> Iterator[ExpertCommand]:
-        """Open ``side``'s pinch, come down over the tube's upper end with the palm frame ``rot`` and close it.
-
-        The palm first rises to the hover height where it is, then crosses over, so it never sweeps the tube.
-        """
+    def _grasp(self, side: emb.Side, rot: np.ndarray, point: float) -> Iterator[ExpertCommand]:
+        """Open ``side``'s pinch, come in along the palm normal (frame ``rot``) to the tube ``point`` m from its
+        closed end, and close the pinch."""
         arm = self.arms[side]
         yield from self._shape(side, self._open_pinch(), ticks=15)
-        above = self._grasp_palm(side, rot) + [0, 0, self.cfg.hover]
-        yield from self._move(side, np.array([*arm.goal[:2], max(arm.goal[2], above[2])]), settle=0)
-        yield from self._move(side, above, turn=rotvec(rot @ arm.rot.T))
-        yield from self._move(side, self._grasp_palm(side, rot), speed=0.08)
+        grasp = self._grip_palm(side, rot, self._on_axis(point))
+        approach = grasp - self.cfg.hover * rot[:, 2]
+        yield from self._move(side, approach + [0, 0, self.cfg.hover], turn=rotvec(rot @ arm.rot.T))
+        yield from self._move(side, approach, speed=0.1)
+        yield from self._move(side, self._grip_palm(side, rot, self._on_axis(point)), speed=0.06)
         yield from self._shape(side, pinch(TUBE.radius + TIP_RADIUS - self.cfg.squeeze), ticks=40)
 
+    def _lifted(self) -> bool:
+        """The tube out of the rack, still hanging inverted within ``max_tilt``, and in the right hand."""
+        c, u = self.tube()
+        out = self.tube_ends()[1][2] > scene.RACK_TOP + 0.01
+        near = np.linalg.norm(c - self.palm("right")) < 0.09
+        return bool(out and near and -u[2] > np.cos(self.cfg.max_tilt))
+
+    # --- the script ----------------------------------------------------------------------------
+
     def _pick(self) -> Generator[ExpertCommand, None, bool]:
-        """Right: pinch the inverted tube near its top and lift it out of the slot (redone when it stays behind)."""
+        """Right: pinch the inverted tube near its closed end, palm beside it, and lift it out (redone on a miss)."""
+        right = self.arms["right"]
         for _ in range(self.cfg.pick_tries):
             self.log.append("pick")
-            yield from self._grasp("right", PALM_DOWN)
-            yield from self._move("right", self.arms["right"].goal + [0, 0, self.cfg.lift], speed=0.1)
-            if self.tube_ends()[1][2] > scene.RACK_TOP + 0.01:
+            top = self.tube_ends()[0][2]
+            yield from self._move("right", np.array([*right.goal[:2], max(right.goal[2], top + 0.08)]))
+            rot = side_frame(self.tube()[1], -LEVEL)
+            yield from self._grasp("right", rot, self.cfg.right_grip)
+            yield from self._move("right", right.goal + [0, 0, self.cfg.lift], speed=0.1)
+            if self._lifted():
                 self.log.append("lifted")
                 return True
             self.log.append("regrasp")
             yield from self._shape("right", self._open_pinch(), ticks=20)
+            yield from self._move("right", right.goal + self.cfg.hover * LEVEL, speed=0.1)
         return False
 
-    def _flip(self) -> Generator[ExpertCommand, None, bool]:
-        """Right: to the handover pose, fingers turned toward the midline, then rolled half a turn: palm up."""
-        self.log.append("flip")
-        yaw = np.array([0.0, 0.0, self.cfg.finger_yaw])
-        yield from self._move("right", np.array(self.cfg.handover), turn=yaw)
-        fingers = self.arms["right"].rot[:, 0]
-        yield from self._move("right", self.arms["right"].goal, speed=self.cfg.roll_speed, turn=np.pi * fingers)
-        yield from self._hold(25)  # the pinch lets the tube swing about its grip line: the left takes it as it leans
+    def _present(self) -> Generator[ExpertCommand, None, bool]:
+        """Right: to the handover, turning palm-down, so the tube lies level with its open end toward the left."""
+        self.log.append("present")
+        right = self.arms["right"]
+        turn = rotvec(side_frame(LEVEL, -UP) @ right.rot.T)
+        yield from self._move("right", np.array(self.cfg.handover), speed=self.cfg.turn_speed, turn=turn, settle=25)
         _, u = self.tube()
-        return bool(u[2] > np.cos(0.5) and np.linalg.norm(self.tube()[0] - self.palm("right")) < 0.12)
+        return bool(u[1] > np.cos(self.cfg.max_tilt) and np.linalg.norm(self.tube()[0] - self.palm("right")) < 0.09)
 
     def _handover(self) -> Generator[ExpertCommand, None, bool]:
-        """Left: pinch the tube near its open end from above; right: open, drop away and go back toward home."""
+        """Left: pinch the level tube near its open end from above; right: open, rise and move away."""
         self.log.append("handover")
-        yield from self._grasp("left", axis_frame(self.tube()[1]))
+        left, right = self.arms["left"], self.arms["right"]
+        yield from self._move("left", np.array([*left.goal[:2], self.palm("right")[2] + self.cfg.hover]), settle=0)
+        yield from self._grasp("left", side_frame(self.tube()[1], -UP), TUBE.length - self.cfg.left_grip)
         yield from self._hold(10)
-        right = self.arms["right"]
         yield from self._shape("right", self._open_pinch(), ticks=20)
-        yield from self._move("right", right.goal - [0, 0, 0.06], speed=0.1, settle=0)
-        yield from self._move("right", right.goal + [0.0, -0.12, 0.0], settle=0)
-        yield from self._move("left", self.arms["left"].goal + [0, 0, 0.02], speed=0.1)
-        return bool(np.linalg.norm(self.tube()[0] - self.palm("left")) < 0.12)
+        yield from self._move("right", right.goal + [0, 0, 0.06], speed=0.1, settle=0)
+        yield from self._move("right", right.goal + [-0.05, -0.15, 0.0], settle=5)
+        return bool(np.linalg.norm(self.tube()[0] - self.palm("left")) < 0.09)
 
     def _over_slot(self, height: float, shift: np.ndarray) -> np.ndarray:
         """The left palm goal that puts the tube's lower end ``shift`` off the target slot, ``height`` above the top."""
@@ -296,26 +177,30 @@ class TubeExpert(Expert):
     def _tilt(self) -> np.ndarray:
         """The rotation vector (world, rad) that would turn the tube's axis (open end) back to vertical."""
         _, u = self.tube()
-        v = np.cross(u, [0.0, 0.0, 1.0])
+        v = np.cross(u, UP)
         return v / max(np.linalg.norm(v), 1e-9) * np.arccos(np.clip(u[2], -1.0, 1.0))
 
     def _insert(self) -> Generator[ExpertCommand, None, str]:
-        """Left: carry the tube over the target slot and search for the seat: ``seated``, ``dropped``, ``gave_up``."""
+        """Left: stand the tube up, carry it over the target slot and search for the seat: ``seated``, ``dropped``,
+        ``gave_up``."""
         self.log.append("carry")
+        left = self.arms["left"]
+        turn = rotvec(side_frame(UP, LEVEL) @ left.rot.T)
+        yield from self._move("left", left.goal + [0, 0, 0.03], speed=self.cfg.turn_speed, turn=turn)
         yield from self._move("left", self._over_slot(self.cfg.carry, np.zeros(3)))
         for k in range(self.cfg.search_tries):
             r = self.cfg.spiral_step * np.sqrt(k)
             shift = r * np.array([np.cos(k * GOLDEN_ANGLE), np.sin(k * GOLDEN_ANGLE), 0.0])
-            for _ in range(2):  # the pinch lets the tube swing: re-aim from where it really is
-                yield from self._move("left", self.arms["left"].goal, speed=0.05, turn=self._tilt())
+            for _ in range(2):  # the grip lets the tube turn a little: re-aim from where it really is
+                yield from self._move("left", left.goal, speed=0.05, turn=self._tilt())
                 yield from self._move("left", self._over_slot(self.cfg.align, shift), speed=0.05)
             outcome = yield from self._descend()
             if outcome == "seated":
                 return "seated"
-            if np.linalg.norm(self.tube()[0] - self.palm("left")) > 0.12:
+            if np.linalg.norm(self.tube()[0] - self.palm("left")) > 0.09:
                 return "dropped"
             self.log.append("jam")
-            yield from self._move("left", self.arms["left"].goal + [0, 0, 0.004], speed=0.05, settle=5)
+            yield from self._move("left", left.goal + [0, 0, 0.004], speed=0.05, settle=5)
         return "gave_up"
 
     def _bottom(self) -> float:
@@ -346,40 +231,10 @@ class TubeExpert(Expert):
         finally:
             arm.integrate = np.ones(3)
 
-    def _release(self, side: emb.Side, up: float) -> Iterator[ExpertCommand]:
+    def _release(self) -> Iterator[ExpertCommand]:
+        """Left: open, back away along the palm normal, then rise."""
         self.log.append("release")
-        yield from self._shape(side, self._open_pinch(), ticks=20)
-        yield from self._move(side, self.arms[side].goal + [0, 0, up])
-
-
-def axis_frame(up: np.ndarray) -> np.ndarray:
-    """A palm-down frame tilted so its palm normal is ``-up`` (a pinch along the tube's axis ``up``), fingers ~ +x."""
-    z = -np.asarray(up, dtype=float) / np.linalg.norm(up)
-    x = np.array([1.0, 0.0, 0.0]) - z[0] * z
-    x /= np.linalg.norm(x)
-    return np.column_stack([x, np.cross(z, x), z])
-
-
-def pinch(half_aperture: float) -> np.ndarray:
-    """``[22]`` hand targets of the tripod pinch (:func:`sim.hand.pinch`) at ``half_aperture`` m (either hand)."""
-    shape = sim_hand.pinch(half_aperture)
-    return np.array([shape[s] for s in emb.HAND_JOINT_SUFFIXES])
-
-
-def rotation(v: np.ndarray) -> np.ndarray:
-    """``[3, 3]`` rotation about ``v``'s direction by ``|v|`` rad."""
-    angle = float(np.linalg.norm(v))
-    if angle < 1e-12:
-        return np.eye(3)
-    quat, mat = np.zeros(4), np.zeros(9)
-    mujoco.mju_axisAngle2Quat(quat, np.asarray(v, dtype=float) / angle, angle)
-    mujoco.mju_quat2Mat(mat, quat)
-    return mat.reshape(3, 3)
-
-
-def rotvec(rot: np.ndarray) -> np.ndarray:
-    """The rotation vector (axis times angle, rad) of ``[3, 3]`` ``rot``."""
-    quat, vel = np.zeros(4), np.zeros(3)
-    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(rot, dtype=float).ravel())
-    mujoco.mju_quat2Vel(vel, quat, 1.0)
-    return vel
+        left = self.arms["left"]
+        yield from self._shape("left", self._open_pinch(), ticks=20)
+        yield from self._move("left", left.goal - 0.04 * left.rot[:, 2], speed=0.1, settle=0)
+        yield from self._move("left", left.goal + [0, 0, 0.08])

@@ -8,7 +8,8 @@ import pytest
 
 from sim.objects import TUBE
 from sim.scenes import tubes as scene
-from sim.tasks.tube_rearranging import TubeRearranging, lower_end, tilt
+from sim.tasks.rollout import run_expert
+from sim.tasks.tube_rearranging import MAX_STEPS, TubeRearranging, lower_end, tilt
 
 INVERTED = (0.0, 1.0, 0.0, 0.0)
 UPRIGHT = (1.0, 0.0, 0.0, 0.0)
@@ -97,3 +98,9 @@ def test_slot_clearance_is_real_geometry(task: TubeRearranging, dx: float, rests
         assert height > scene.DEPTH - TUBE.radius, height
     else:
         assert height < 0.001 and task.success(), height
+
+
+def test_expert_hands_the_tube_over(task: TubeRearranging) -> None:
+    """Seed 0 (source slot 2): the right picks the tube and turns it level, the left takes it from above."""
+    res = run_expert(task, seed=0, max_steps=MAX_STEPS)
+    assert res.metrics["picked"] == 1.0 and res.metrics["handed_over"] == 1.0, res.metrics
