@@ -79,6 +79,22 @@ def test_round_trip_matches_grpc_engine(server: ServerThread, engine: VlaEngine)
         assert "prev_total_ms" in reply["server_timing"]
 
 
+def test_episode_control_messages_are_acknowledged_between_observations(server: ServerThread) -> None:
+    """Newer openpi clients send ``__ctrl__`` frames (``episode_start``/``episode_end``); they are no observations."""
+    with connect(ws_url(server), compression=None, max_size=None) as ws:
+        ws.recv()
+        start = {"__ctrl__": "episode_start", "__experiment__": "x", "__task__": "t", "__episode_id__": 3}
+        ws.send(packb(start))
+        assert unpackb(ws.recv()) == {"__ctrl__": "episode_start", "ok": True}
+        ws.send(packb(aloha_obs(1)))
+        assert unpackb(ws.recv())["actions"].shape == (50, 64)
+        ws.send(packb({"__ctrl__": "episode_end", "__success__": True}))
+        assert unpackb(ws.recv())["ok"] is True
+        ws.send(packb({"__ctrl__": "reboot"}))
+        text = ws.recv()
+        assert isinstance(text, str) and "__ctrl__" in text and "episode_start" in text
+
+
 def test_bad_observation_sends_text_then_closes(server: ServerThread) -> None:
     obs = aloha_obs(0)
     obs["state"] = np.zeros(10, np.float32)

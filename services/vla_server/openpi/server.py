@@ -36,6 +36,11 @@ CLOSE_BAD_INPUT = 1008  # policy violation
 CLOSE_INTERNAL = 1011
 
 
+CTRL_KEY = "__ctrl__"
+CTRL_KINDS = ("episode_start", "episode_end")
+"""Control messages newer openpi clients send between observations; answered without inference."""
+
+
 class OpenpiServer:
     """The websocket endpoint; shares the engine (and so the batches) with the gRPC server."""
 
@@ -125,7 +130,11 @@ class OpenpiServer:
                 try:
                     if isinstance(message, str):
                         raise DecodeError("frame", "expected a binary msgpack-numpy frame, got text")
-                    obs, seed, steps = self.keymap.observation(unpackb(message))
+                    frame = unpackb(message)
+                    if isinstance(frame, dict) and CTRL_KEY in frame:
+                        await ws.send(packb(self._control(frame)))
+                        continue
+                    obs, seed, steps = self.keymap.observation(frame)
                     result = await self.engine.submit(obs, seed=seed, num_steps=steps)
                 except Exception as exc:
                     with contextlib.suppress(ConnectionClosed):
@@ -145,6 +154,19 @@ class OpenpiServer:
                 prev_total_ms = 1e3 * (time.monotonic() - t0)
         except ConnectionClosed:
             return
+
+    def _control(self, frame: dict) -> dict:
+        """An openpi client's ``__ctrl__`` message (``episode_start`` / ``episode_end``): acknowledged and logged; the
+        policy keeps no per-episode state, so nothing else changes."""
+        kind = frame[CTRL_KEY]
+        if kind not in CTRL_KINDS:
+            raise DecodeError(CTRL_KEY, f"expected one of {list(CTRL_KINDS)}, got {kind!r}")
+        fields = {
+            k.strip("_"): v for k, v in frame.items() if k != CTRL_KEY and isinstance(v, str | int | float | bool)
+        }
+        log.info("openpi %s", kind, extra=fields)
+        OPENPI_REQUESTS.labels(str(kind)).inc()
+        return {"__ctrl__": kind, "ok": True}
 
     async def _fail(self, ws: Any, exc: BaseException) -> None:
         bad_input = isinstance(exc, DecodeError | ValidationError)
