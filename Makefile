@@ -45,11 +45,13 @@ lint: install
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy services/common services/robot_gateway
 
-# docker-compose (Debian's package) validates the compose file offline; best effort, the test skips without it.
+# docker-compose and kubectl (Debian's packages) validate the compose file and render the Kubernetes manifests
+# offline; best effort, their tests skip without them.
+DEBIAN_TOOLS := docker-compose kubectl
 tools:
-	@command -v docker-compose >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
-	  { apt-get install -y -qq docker-compose >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq docker-compose; } >/dev/null 2>&1; }; } || \
-	  echo "note: docker-compose unavailable; the compose file is checked structurally only"
+	@for t in $(DEBIAN_TOOLS); do command -v $$t >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
+	  { apt-get install -y -qq $$t >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq $$t; } >/dev/null 2>&1; }; } || \
+	  echo "note: $$t unavailable; its checks are skipped"; done
 
 # pytest exits 5 when it collects nothing; that is not a failure of the suite.
 test: install tools lint
