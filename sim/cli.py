@@ -133,5 +133,37 @@ def expert(
     typer.echo(json.dumps(out, indent=None if as_json else 2))
 
 
+@app.command("strip")
+def strip(
+    task: Annotated[str, typer.Option("--task", help="Task name (dexmode sim tasks).")],
+    out: Annotated[str, typer.Option("--out", help="PNG to write (e.g. docs/tasks/TASK.png).")],
+    seed: Annotated[int, typer.Option("--seed", help="Episode seed.")] = 0,
+    frames: Annotated[int, typer.Option("--frames", min=2, help="Key frames, evenly spaced in time.")] = 5,
+    camera: Annotated[str, typer.Option("--camera", help="Camera (the robot's head camera sees the workspace).")] = (
+        "head_left"
+    ),
+) -> None:
+    """One expert episode as a strip of key frames (like the paper's Fig. 4), with each frame's time."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import tempfile
+    from pathlib import Path
+
+    from services.common.names import UnknownNameError
+    from sim.render import key_frame_strip
+    from sim.tasks import make_task
+    from sim.tasks.rollout import VIDEO_FPS, run_expert
+
+    try:
+        sim_task = make_task(task)
+    except UnknownNameError as e:
+        typer.echo(f"error: {e.problem}", err=True)
+        raise typer.Exit(2) from None
+    with tempfile.TemporaryDirectory() as tmp:
+        gif = Path(tmp) / "episode.gif"
+        result = run_expert(sim_task, seed, video=gif, camera=camera)
+        path = key_frame_strip(gif, Path(out), frames, VIDEO_FPS, title=f"{task} (seed {seed})")
+    typer.echo(f"wrote {path}: success {result.success}, progress {result.progress:.2f}, {result.steps} steps")
+
+
 if __name__ == "__main__":
     app()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import mujoco
 import numpy as np
 
@@ -44,3 +46,25 @@ class CameraRenderer:
             r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
             self._renderers[key] = r
         return self._renderers[key]
+
+
+def key_frame_strip(gif: str | Path, out: str | Path, frames: int, fps: float, title: str = "") -> Path:
+    """``frames`` evenly spaced frames of an episode GIF side by side, each labelled with its time; a PNG."""
+    import imageio.v3 as iio
+    from PIL import Image, ImageDraw
+
+    video = iio.imread(str(gif), index=None)[..., :3]
+    picks = np.linspace(0, len(video) - 1, frames).round().astype(int)
+    h, w = video.shape[1:3]
+    head = 18 if title else 0
+    sheet = Image.new("RGB", (w * frames, h + head + 16), "white")
+    draw = ImageDraw.Draw(sheet)
+    if title:
+        draw.text((4, 2), title, fill="black")
+    for k, i in enumerate(picks):
+        sheet.paste(Image.fromarray(video[i]), (k * w, head))
+        draw.text((k * w + 4, head + h + 2), f"t = {i / fps:.1f} s", fill="black")
+    path = Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sheet.save(path)
+    return path

@@ -195,3 +195,16 @@ def test_cli_expert_unknown_task_is_one_line() -> None:
     assert res.returncode == 2 and res.stdout == ""
     assert res.stderr.strip().count("\n") == 0 and "Traceback" not in res.stderr
     assert "did you mean 'tabletop_pick'" in res.stderr and "known:" in res.stderr
+
+
+def test_sim_strip_writes_a_key_frame_strip(tmp_path: Path) -> None:
+    from PIL import Image
+
+    out = tmp_path / "strip.png"
+    res = subprocess.run(
+        [str(ROOT / ".venv/bin/dexmode"), "sim", "strip", "--task", "tabletop_pick", "--frames", "3", "--out", out],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-1500:]
+    w, h = Image.open(out).size
+    assert w == 3 * 320 and h > 240 and "success True" in res.stdout
