@@ -10,18 +10,27 @@ from typing import Any, Literal
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.common.errors import ConflictError, DexmodeError, NotFoundError, UnavailableError, ValidationError
 from services.common.skills import SKILL_NAMES
+from services.robot_gateway.api_models import (
+    PROBLEM,
+    EpisodeList,
+    EpisodeView,
+    EstopState,
+    Problem,
+    RobotStateView,
+    Status,
+    problems,
+)
 from services.robot_gateway.config import EpisodeSpec
 from services.robot_gateway.core import GatewayCore
 from services.robot_gateway.metrics import render_metrics
 
 SkillName = Literal[SKILL_NAMES]  # type: ignore[valid-type]  # the registry's names: an enum in the OpenAPI document
-PROBLEM = "application/problem+json"
 _STATUS = {ValidationError: 422, NotFoundError: 404, ConflictError: 409, UnavailableError: 503}
 
 
@@ -66,6 +75,20 @@ def problem(status: int, title: str, detail: str, **extra: Any) -> JSONResponse:
     return JSONResponse({**body, **extra}, status_code=status, media_type=PROBLEM)
 
 
+def _declare_problem_schema(app: FastAPI) -> None:
+    """Put :class:`Problem` into the OpenAPI components the routes' problem responses refer to."""
+    from fastapi.openapi.utils import get_openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            doc.setdefault("components", {}).setdefault("schemas", {})["Problem"] = Problem.model_json_schema()
+            app.openapi_schema = doc
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
 def _install_errors(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -108,47 +131,50 @@ def create_app(core: GatewayCore, token: str | None = None) -> FastAPI:
     """The REST app over ``core``; with ``token``, every route but the probes needs ``authorization: Bearer``."""
     app = FastAPI(title="DexMoDE robot gateway", version="1", description="Episode control (DESIGN §4).")
     _install_errors(app)
+    auth = (401,) if token else ()
     if token:
         _install_auth(app, token)
 
-    @app.post("/v1/episodes", status_code=201)
+    @app.post("/v1/episodes", status_code=201, response_model=EpisodeView, responses=problems(*auth, 409, 422, 503))
     def create_episode(body: EpisodeCreate) -> dict[str, Any]:
         return core.create_episode(body.to_spec())
 
-    @app.get("/v1/episodes")
+    @app.get("/v1/episodes", response_model=EpisodeList, responses=problems(*auth))
     def list_episodes() -> dict[str, Any]:
         return {"episodes": core.list_episodes()}
 
-    @app.get("/v1/episodes/{episode_id}")
+    @app.get("/v1/episodes/{episode_id}", response_model=EpisodeView, responses=problems(*auth, 404, 422))
     def get_episode(episode_id: str) -> dict[str, Any]:
         return core.get_episode(episode_id)
 
-    @app.post("/v1/episodes/{episode_id}/stop")
+    @app.post("/v1/episodes/{episode_id}/stop", response_model=EpisodeView, responses=problems(*auth, 404, 422))
     def stop_episode(episode_id: str) -> dict[str, Any]:
         return core.stop_episode(episode_id)
 
-    @app.post("/v1/estop")
+    @app.post("/v1/estop", response_model=EstopState, responses=problems(*auth, 422))
     def estop(body: EstopBody | None = None) -> dict[str, Any]:
         return core.estop(body.reason if body else "")
 
-    @app.post("/v1/estop/reset")
+    @app.post("/v1/estop/reset", response_model=EstopState, responses=problems(*auth))
     def estop_reset() -> dict[str, Any]:
         return core.reset_estop()
 
-    @app.get("/v1/robot/state")
+    @app.get("/v1/robot/state", response_model=RobotStateView, responses=problems(*auth))
     def robot_state() -> dict[str, Any]:
         return core.robot_state()
 
-    @app.get("/healthz")
+    @app.get("/healthz", response_model=Status)
     def healthz() -> dict[str, str]:
         return {"status": "ok"}
 
-    @app.get("/readyz", response_model=None)
-    def readyz() -> dict[str, str] | JSONResponse:
+    @app.get("/readyz", response_model=Status, responses=problems(503))
+    def readyz() -> Any:
         ok, why = core.ready()
         return {"status": "ready"} if ok else problem(503, "Not ready", why)
 
-    @app.get("/metrics")
+    _declare_problem_schema(app)
+
+    @app.get("/metrics", response_class=PlainTextResponse, responses=problems(*auth))
     def metrics() -> Response:
         return Response(render_metrics(core), media_type="text/plain; version=0.0.4")
 

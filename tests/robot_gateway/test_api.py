@@ -107,3 +107,26 @@ def test_with_a_token_every_route_but_the_probes_answers_401_without_it() -> Non
             assert ok.status_code == 200, ok.text
     finally:
         core.shutdown()
+
+
+def test_the_openapi_document_declares_every_answer() -> None:
+    core = GatewayCore(GatewayConfig(backend="null"), make_backend("null", clock="realtime"))
+    for token, extra in ((None, set()), ("t", {"401"})):
+        doc = create_app(core, token=token).openapi()
+        assert "Problem" in doc["components"]["schemas"]
+        for path, ops in doc["paths"].items():
+            for method, op in ops.items():
+                ok = op["responses"][next(s for s in op["responses"] if s.startswith("2"))]
+                if path == "/metrics":
+                    assert "text/plain" in ok["content"]
+                else:
+                    schema = ok["content"]["application/json"]["schema"]
+                    assert schema.get("$ref") or schema.get("type"), (method, path, "untyped answer")
+                problems = {s for s in op["responses"] if s[0] in "45"}
+                for s in problems:
+                    assert "application/problem+json" in op["responses"][s]["content"], (method, path, s)
+                if path not in ("/healthz", "/readyz", "/metrics"):
+                    assert extra <= problems, (method, path)
+        create = doc["paths"]["/v1/episodes"]["post"]["responses"]
+        assert {"409", "422", "503"} <= set(create)
+        assert doc["paths"]["/v1/episodes/{episode_id}"]["get"]["responses"]["404"]
