@@ -96,7 +96,16 @@ def summary(task: str, checkpoint: str, trials: list[Trial]) -> dict[str, Any]:
         "success_rate": round(sum(t.success for t in trials) / n, 4),
         "progress_mean": round(sum(t.progress for t in trials) / n, 4),
         "per_trial": [{k: v for k, v in asdict(t).items() if k != "metrics"} for t in trials],
-    }
+    } | _pcr(trials)
+
+
+def _pcr(trials: list[Trial]) -> dict[str, float]:
+    """Peeling's completion ratio, exact and in the paper's 25 % steps, when the task reports it."""
+    pcr = [t.metrics["pcr"] for t in trials if "pcr" in t.metrics]
+    if not pcr:
+        return {}
+    steps = [t.metrics.get("pcr_25", 0.0) for t in trials if "pcr" in t.metrics]
+    return {"pcr_mean": round(sum(pcr) / len(pcr), 4), "pcr_25": round(sum(steps) / len(steps), 4)}
 
 
 def evaluate(task: str, checkpoint: Path, trials: int, seed: int, gateway_url: str | None, log_dir: Path) -> dict:

@@ -259,3 +259,42 @@ def pinch(half_aperture: float) -> dict[str, float]:
     for k, joint in enumerate(_PINCH_JOINTS):
         out[joint] = float(np.interp(half_aperture, widths, angles[:, k]))
     return out
+
+
+CHARGER_PINCH_LIFT: Final = -0.35
+"""``mcp_fe`` of the ring and little finger in :func:`charger_pinch`, rad: bent back (toward the hand's back) to
+the joint limit."""
+
+
+def charger_pinch(half_aperture: float) -> dict[str, float]:
+    """:func:`pinch` with the ring and little finger bent back out of the way instead of flat.
+
+    With the palm down and a plug's prongs out past the little finger, flat ring and little fingers hang over
+    the socket's housing; bent back they clear it by about 2 cm more.
+    """
+    out = pinch(half_aperture)
+    for finger in ("ring", "pinky"):
+        out[f"{finger}_mcp_fe"] = CHARGER_PINCH_LIFT
+    return out
+
+
+PEEL_POWER_GRASP: Final[dict[str, float]] = {
+    **{f"{f}_mcp_fe": 1.1 for f in ("index", "middle", "ring", "pinky")},
+    **{f"{f}_pip": 1.5 for f in ("index", "middle", "ring", "pinky")},
+    **{f"{f}_dip": 1.0 for f in ("index", "middle", "ring", "pinky")},
+    "thumb_cmc_fe": 0.9,
+    "thumb_cmc_aa": 0.6,
+    "thumb_mcp_fe": 0.7,
+    "thumb_ip": 0.7,
+}
+"""The :func:`peel_power_grasp` closed posture (rad): the four fingers wrap past a 22 mm handle lying across
+the palm, the thumb closes over the index (the PD's torque limit, not the posture, sets the grip)."""
+
+
+def peel_power_grasp(closure: float) -> dict[str, float]:
+    """A power grasp of a handle across the palm, ``closure`` 0 (flat) .. 1 (:data:`PEEL_POWER_GRASP`)."""
+    c = float(np.clip(closure, 0.0, 1.0))
+    out = dict.fromkeys(JOINT_SPECS, 0.0)
+    for joint, q in PEEL_POWER_GRASP.items():
+        out[joint] = c * q
+    return out

@@ -297,3 +297,51 @@ def tube_body(spec: TubeSpec, pos: str, quat: str = "1 0 0 0") -> str:
         f'<geom class="object_visual" type="cylinder" pos="0 0 {h - r:.5g}" size="{r + 0.0008:.5g} 0.004" '
         'rgba="0.85 0.15 0.1 1"/></body>'
     )
+
+
+@dataclass(frozen=True)
+class PeelerSpec:
+    """A Y-peeler for ``apple_peeling``: a round handle along the body's z, a yoke, and a blade bar along x.
+
+    Attributes:
+        handle_length, handle_radius: the handle capsule, from the body origin up, m.
+        blade_half, blade_radius: the blade bar's half-length (along x) and radius, m.
+        blade_height: the blade bar's height above the body origin, m.
+        mass: kg. friction: the blade's sliding friction (a wet apple's skin under steel is slippery).
+    """
+
+    handle_length: float = 0.10
+    handle_radius: float = 0.011
+    blade_half: float = 0.03
+    blade_radius: float = 0.002
+    blade_height: float = 0.17
+    mass: float = 0.06
+    friction: float = 0.3
+
+
+PEELER: Final = PeelerSpec()
+PEELER_BODY: Final = "peeler"
+PEELER_BLADE: Final = "peeler_blade"
+
+
+def peeler_body(spec: PeelerSpec, pos: str) -> str:
+    """MJCF body with a free joint named ``peeler``; the blade geom is ``peeler_blade``."""
+    hl, hr, bh, bz = spec.handle_length, spec.handle_radius, spec.blade_half, spec.blade_height
+    f = f'friction="{spec.friction:.4g} 0.005 0.0001"'
+    yoke = "".join(
+        f'<geom class="object" type="capsule" fromto="{s * bh:.4g} 0 {hl:.4g} {s * bh:.4g} 0 {bz:.4g}" size="0.0025" '
+        'rgba="0.7 0.7 0.75 1"/>'
+        for s in (-1, 1)
+    )
+    return (
+        f'<body name="{PEELER_BODY}" pos="{pos}"><freejoint name="{PEELER_BODY}"/>'
+        f'<inertial pos="0 0 {0.5 * hl:.4g}" mass="{spec.mass:.4g}" diaginertia="6e-5 6e-5 5e-6"/>'
+        f'<geom name="peeler_handle" class="object" type="capsule" fromto="0 0 {hr:.4g} 0 0 {hl:.4g}" '
+        f'size="{hr:.4g}" rgba="0.15 0.45 0.2 1" friction="1.0 0.01 0.0002"/>'
+        f'<geom class="object" type="capsule" fromto="{-bh:.4g} 0 {hl:.4g} {bh:.4g} 0 {hl:.4g}" size="0.0025" '
+        'rgba="0.7 0.7 0.75 1"/>'
+        f"{yoke}"
+        f'<geom name="{PEELER_BLADE}" class="object" type="capsule" fromto="{-bh:.4g} 0 {bz:.4g} {bh:.4g} 0 {bz:.4g}" '
+        f'size="{spec.blade_radius:.4g}" condim="3" {f} rgba="0.85 0.85 0.9 1"/>'
+        "</body>"
+    )

@@ -31,7 +31,7 @@ class TaskInfo:
         skill, axis: the IMCopilot skill and axis that hand gets.
         success: ``lift`` (an object rose >= 5 cm), ``rotate`` (turned >= 2π, no drop), ``gears`` (all three
             gears seated), ``charger`` (prongs >= 8 mm deep in the strip), ``tube`` (the tube upright in
-            its target slot, released), or None (not judged).
+            its target slot, released), ``peel`` (a full ring peeled: PCR 1), or None (not judged).
         max_steps: the step limit of one episode at the control rate.
         metrics: the task metrics a backend reports for it (names only).
     """
@@ -64,6 +64,8 @@ class TaskInfo:
             return metrics["insertion_depth_m"] >= CHARGER_INSERTED_M
         if self.success == "tube" and "inserted" in metrics:
             return metrics["inserted"] >= 1.0
+        if self.success == "peel" and "pcr" in metrics:
+            return metrics["pcr"] >= 1.0
         return None
 
 
@@ -74,6 +76,7 @@ CHARGER_INSERTED_M = 0.008
 """A ``charger`` success: both prongs at least this deep in the strip's slots."""
 
 _LIFT = ("max_object_lift_m",)
+_PEEL = ("pcr", "pcr_25", "patches_peeled", "strokes", "rotations")
 _TUBE = ("picked", "handed_over", "inserted", "tube_tilt_rad", "tube_slot_offset_m", "tube_seat_height_m")
 _CHARGER = ("insertion_depth_m", "max_insertion_depth_m", "grasped", "lifted", "aligned", "inserted")
 _GEARS = ("gears_seated", "gear_small_depth_m", "gear_medium_depth_m", "gear_large_depth_m")
@@ -123,6 +126,17 @@ TASKS: Mapping[str, TaskInfo] = MappingProxyType(
                 "tube",
                 1500,
                 _TUBE,
+            ),  # fmt: skip
+            TaskInfo(
+                "apple_peeling",
+                "peeling",
+                ("peel a full ring off the apple",),
+                "left",
+                "rotate",
+                "z+",
+                "peel",
+                4000,
+                _PEEL,
             ),  # fmt: skip
             TaskInfo("idle", "tabletop", (), None, "hold", "z+", None, 500),
         )

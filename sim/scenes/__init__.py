@@ -1,4 +1,4 @@
-"""Scene registry: ``tabletop``, ``gears``, ``charger``, ``tubes`` and ``inhand/{pingpong,tennis,apple}``.
+"""Scene registry: ``tabletop``, ``gears``, ``charger``, ``tubes``, ``peeling`` and ``inhand/{pingpong,tennis,apple}``.
 
 spec = get_scene("inhand/apple"); model = mujoco.MjModel.from_xml_string(spec.xml())
 """
@@ -18,6 +18,7 @@ from sim.objects import get_object
 from sim.scenes import inhand
 from sim.scenes.charger import charger_xml, reset_charger
 from sim.scenes.gears import gears_xml, reset_gears
+from sim.scenes.peeling import peeling_xml, reset_peeling
 from sim.scenes.tabletop import reset_tabletop, tabletop_xml
 from sim.scenes.tubes import reset_tubes, tubes_xml
 
@@ -57,6 +58,7 @@ SCENES: Final[dict[str, SceneSpec]] = {
     "gears": SceneSpec("gears", gears_xml, reset_gears),
     "charger": SceneSpec("charger", charger_xml, reset_charger),
     "tubes": SceneSpec("tubes", tubes_xml, reset_tubes),
+    "peeling": SceneSpec("peeling", peeling_xml, reset_peeling),
     **{
         f"inhand/{o}": SceneSpec(f"inhand/{o}", functools.partial(inhand.inhand_xml, o), _inhand_reset(o), obj=o)
         for o in ("pingpong", "tennis", "apple")

@@ -1,0 +1,106 @@
+"""``apple_peeling``: the peel model on hand-built contacts, PCR, the seeded reset, and both rotation steps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.common import embodiment as emb
+from sim.scenes import peeling as scene
+from sim.simulator import Simulator
+from sim.tasks.peel_model import BladeContact, PeelConfig, PeelRing, pcr_25
+from sim.tasks.peel_rotate import CopilotRotate, LocalRotate
+
+CHECKPOINTS = Path(__file__).resolve().parents[2] / "services" / "copilot_server" / "checkpoints"
+
+
+def _contact(azimuth: float, force: float, speed: float, z: float = 0.02) -> BladeContact:
+    return BladeContact(np.array([0.03 * np.cos(azimuth), 0.03 * np.sin(azimuth), z]), force, speed)
+
+
+@pytest.fixture(scope="module")
+def sim() -> Simulator:
+    return Simulator("peeling")
+
+
+def test_a_patch_comes_off_with_force_in_the_window_while_sliding() -> None:
+    ring = PeelRing(PeelConfig(patches=8, cut_length=0.004))
+    c = _contact(np.deg2rad(10), force=3.0, speed=0.05)  # patch 0; 0.05 m/s × 0.02 s = 1 mm per tick
+    assert ring.observe([c], 0.02) == [] and ring.observe([c] * 3, 0.02) == [0]
+    assert ring.peeled.tolist() == [True] + [False] * 7
+
+
+@pytest.mark.parametrize(
+    ("force", "speed", "z"),
+    [(0.1, 0.05, 0.02), (50.0, 0.05, 0.02), (3.0, 0.0, 0.02), (3.0, 0.05, -0.02)],
+    ids=["too_light", "too_hard", "not_sliding", "below_the_band"],
+)
+def test_no_patch_comes_off_outside_the_window(force: float, speed: float, z: float) -> None:
+    ring = PeelRing()
+    for _ in range(100):
+        ring.observe([_contact(1.0, force, speed, z)], 0.02)
+    assert not ring.peeled.any() and ring.pcr() == 0.0
+
+
+def test_patch_index_follows_azimuth_in_the_apple_frame() -> None:
+    ring = PeelRing(PeelConfig(patches=8))
+    assert [ring.patch_of(_contact(np.deg2rad(a), 1, 1).pos) for a in (5, 50, 95, 185, 355)] == [0, 1, 2, 4, 7]
+
+
+def test_pcr_and_pcr_25_by_hand() -> None:
+    ring = PeelRing(PeelConfig(patches=8))
+    ring.cut[:3] = 1.0  # 3 of 8 off
+    assert ring.pcr() == pytest.approx(0.375) and pcr_25(ring.pcr()) == 0.25
+    assert [pcr_25(p) for p in (0.0, 0.24, 0.25, 0.5, 0.74, 0.875, 1.0)] == [0, 0, 0.25, 0.5, 0.5, 0.75, 1.0]
+    ring.cut[:] = 1.0
+    assert ring.complete() and ring.pcr() == 1.0
+
+
+def test_seeded_reset_is_deterministic_and_holds_the_apple(sim: Simulator) -> None:
+    a = sim.reset(3).qpos.copy(), sim.data.qpos.copy()
+    b = sim.reset(3).qpos.copy(), sim.data.qpos.copy()
+    np.testing.assert_array_equal(a[1], b[1])
+    apple = sim.data.xpos[sim.model.body(scene.APPLE).id]
+    palm = sim.data.site_xpos[sim.model.site("left_palm_center").id]
+    assert 0.02 < apple[2] - palm[2] < 0.06 and np.linalg.norm(apple[:2] - palm[:2]) < 0.04
+
+
+def _apple_yaw(sim: Simulator) -> float:
+    x = sim.data.xmat[sim.model.body(scene.APPLE).id].reshape(3, 3)[:, 0]
+    return float(np.arctan2(x[1], x[0]))
+
+
+def _run_phase(sim: Simulator, rotator, step: float) -> None:
+    targets = np.array(sim.data.ctrl[: emb.STATE_DIM])
+    for t in rotator.phase(sim, step):
+        if t.arm is not None:
+            targets[emb.LEFT_ARM] = t.arm
+        if t.hand is not None:
+            targets[emb.LEFT_HAND] = t.hand
+        sim.step(targets, 10)
+
+
+def test_local_rotate_turns_the_apple_by_about_the_step(sim: Simulator) -> None:
+    sim.reset(0)
+    yaw0, step = _apple_yaw(sim), np.pi / 4
+    _run_phase(sim, LocalRotate(), step)
+    turned = (_apple_yaw(sim) - yaw0 + np.pi) % (2 * np.pi) - np.pi
+    assert turned == pytest.approx(step, abs=0.15)
+
+
+def test_copilot_rotate_streams_and_applies_targets(sim: Simulator) -> None:
+    from tests.copilot_server.test_server import LoopbackServer
+
+    server = LoopbackServer(CHECKPOINTS)
+    try:
+        sim.reset(0)
+        rot = CopilotRotate(server.target, seconds_per_rad=1.0)
+        before = sim.data.ctrl[emb.LEFT_HAND].copy()
+        _run_phase(sim, rot, 0.5)  # 0.5 s: 25 control ticks, 13 observations at 20 Hz
+        rot.close()
+        assert rot.commands == 13
+        assert not np.allclose(sim.data.ctrl[emb.LEFT_HAND], before)
+    finally:
+        server.stop()
