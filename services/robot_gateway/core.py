@@ -153,18 +153,20 @@ class GatewayCore:
 
     def estop(self, reason: str = "") -> dict[str, Any]:
         """Hold the robot and refuse motion until :meth:`reset_estop`."""
-        self.estop_event.set()
+        self.estop_event.set()  # at once, before the lock: the next tick holds whatever it is doing
         loop = self.active()
         if loop is not None:
-            loop.post_event("estop", reason=reason)
+            with self.backend_lock:
+                loop.post_event("estop", reason=reason)
         return {"estop": True}
 
     def reset_estop(self) -> dict[str, Any]:
-        was = self.estop_event.is_set()
-        self.estop_event.clear()
         loop = self.active()
-        if loop is not None and was:
-            loop.post_event("estop_reset")
+        with self.backend_lock:  # between ticks: the first tick that moves again also logs the reset
+            was = self.estop_event.is_set()
+            self.estop_event.clear()
+            if loop is not None and was:
+                loop.post_event("estop_reset")
         return {"estop": False}
 
     def teleop_command(self, seq: int, arm: Any, hand: Any, body: Any, pedals: Pedals | None) -> None:

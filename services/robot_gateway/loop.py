@@ -212,10 +212,12 @@ class ControlLoop:
     def _tick(self) -> None:
         t0, c0 = time.perf_counter(), time.thread_time()
         backend, step = self.deps.backend, self.step
-        while self._posted:
-            kind, fields = self._posted.popleft()
-            self.emit(kind, **fields)
         with self.deps.backend_lock:
+            # e-stop and reset change under this lock with their event posted, so the tick that first obeys
+            # one also logs it
+            while self._posted:
+                kind, fields = self._posted.popleft()
+                self.emit(kind, **fields)
             state = backend.read_state()
             images = self._maybe_request(state, step)
             vla = self._vla_action(step)
