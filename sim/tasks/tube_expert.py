@@ -124,7 +124,7 @@ class TubeExpert(TwoPalms):
         """The tube out of the rack, still hanging inverted within ``max_tilt``, and in the right hand."""
         c, u = self.tube()
         out = self.tube_ends()[1][2] > scene.RACK_TOP + 0.01
-        near = np.linalg.norm(c - self.palm("right")) < 0.09
+        near = self._held("right")
         return bool(out and near and -u[2] > np.cos(self.cfg.max_tilt))
 
     # --- the script ----------------------------------------------------------------------------
@@ -143,6 +143,8 @@ class TubeExpert(TwoPalms):
                 self.log.append("lifted")
                 return True
             self.log.append("regrasp")
+            # lower it back toward the slot before opening, so a tipped tube is not dropped from the lift height
+            yield from self._move("right", right.goal - [0, 0, self.cfg.lift - 0.01], speed=0.05)
             yield from self._shape("right", self._open_pinch(), ticks=20)
             yield from self._move("right", right.goal + self.cfg.hover * LEVEL, speed=0.1)
         return False
@@ -154,7 +156,7 @@ class TubeExpert(TwoPalms):
         turn = rotvec(side_frame(LEVEL, -UP) @ right.rot.T)
         yield from self._move("right", np.array(self.cfg.handover), speed=self.cfg.turn_speed, turn=turn, settle=25)
         _, u = self.tube()
-        return bool(u[1] > np.cos(self.cfg.max_tilt) and np.linalg.norm(self.tube()[0] - self.palm("right")) < 0.09)
+        return bool(u[1] > np.cos(self.cfg.max_tilt) and self._held("right"))
 
     def _handover(self) -> Generator[ExpertCommand, None, bool]:
         """Left: pinch the level tube near its open end from above; right: open, rise and move away."""
@@ -166,7 +168,7 @@ class TubeExpert(TwoPalms):
         yield from self._shape("right", self._open_pinch(), ticks=20)
         yield from self._move("right", right.goal + [0, 0, 0.06], speed=0.1, settle=0)
         yield from self._move("right", right.goal + [-0.05, -0.15, 0.0], settle=5)
-        return bool(np.linalg.norm(self.tube()[0] - self.palm("left")) < 0.09)
+        return self._held("left")
 
     def _over_slot(self, height: float, shift: np.ndarray) -> np.ndarray:
         """The left palm goal that puts the tube's lower end ``shift`` off the target slot, ``height`` above the top."""
@@ -189,19 +191,25 @@ class TubeExpert(TwoPalms):
         yield from self._move("left", left.goal + [0, 0, 0.03], speed=self.cfg.turn_speed, turn=turn)
         yield from self._move("left", self._over_slot(self.cfg.carry, np.zeros(3)))
         for k in range(self.cfg.search_tries):
+            if not self._held("left"):
+                return "dropped"
             r = self.cfg.spiral_step * np.sqrt(k)
             shift = r * np.array([np.cos(k * GOLDEN_ANGLE), np.sin(k * GOLDEN_ANGLE), 0.0])
             for _ in range(2):  # the grip lets the tube turn a little: re-aim from where it really is
                 yield from self._move("left", left.goal, speed=0.05, turn=self._tilt())
                 yield from self._move("left", self._over_slot(self.cfg.align, shift), speed=0.05)
             outcome = yield from self._descend()
+            if not self._held("left"):  # a tube that fell into another slot also ends at the slots' bottom height
+                return "dropped"
             if outcome == "seated":
                 return "seated"
-            if np.linalg.norm(self.tube()[0] - self.palm("left")) > 0.09:
-                return "dropped"
             self.log.append("jam")
             yield from self._move("left", left.goal + [0, 0, 0.004], speed=0.05, settle=5)
         return "gave_up"
+
+    def _held(self, side: emb.Side) -> bool:
+        """The tube's centre within reach of ``side``'s palm (it has not fallen out of the grip)."""
+        return bool(np.linalg.norm(self.tube()[0] - self.palm(side)) < 0.09)
 
     def _bottom(self) -> float:
         """The tube's lower end above the target slot's bottom, m."""
