@@ -12,10 +12,8 @@ from typing import Final
 import mujoco
 import numpy as np
 
-from services.common import embodiment as emb
-from sim import robot
 from sim.objects import GEARS, gear_body, get_gear
-from sim.scenes.tabletop import TABLE_TOP, tabletop_xml
+from sim.scenes.tabletop import TABLE_TOP, reset_robot, tabletop_xml
 
 GEAR_NAMES: Final = tuple(GEARS)
 """Gear ``i`` goes on shaft ``i``."""
@@ -74,20 +72,10 @@ def gear_qpos(model: mujoco.MjModel, gear: str) -> slice:
     return slice(adr, adr + 7)
 
 
-def _reset_robot(model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
-    """Home pose with joint noise of 0.02 rad, targets on it (``reset_tabletop`` does the same with its objects)."""
-    mujoco.mj_resetData(model, data)
-    home = np.array(robot.home_pose())
-    for i, name in enumerate(emb.JOINT_NAMES):
-        j = model.joint(name).id
-        q = np.clip(home[i] + rng.uniform(-0.02, 0.02), *model.jnt_range[j])
-        data.qpos[model.jnt_qposadr[j]] = q
-        data.ctrl[i] = q
-
 
 def reset_gears(model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
     """Home pose with small joint noise (as ``tabletop``); gears flat on the table at random spots, random yaw."""
-    _reset_robot(model, data, rng)
+    reset_robot(model, data, rng)
     placed: list[np.ndarray] = []
     for g in GEAR_NAMES:
         for _ in range(200):

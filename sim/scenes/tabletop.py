@@ -61,8 +61,8 @@ def tabletop_xml() -> str:
 </mujoco>"""
 
 
-def reset_tabletop(model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
-    """Home pose with small joint noise; objects at random non-overlapping spots with random yaw."""
+def reset_robot(model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
+    """Every scene's robot reset: the home pose with joint noise of 0.02 rad, the targets on it."""
     mujoco.mj_resetData(model, data)
     home = np.array(robot.home_pose())
     for i, name in enumerate(emb.JOINT_NAMES):
@@ -70,6 +70,11 @@ def reset_tabletop(model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Ge
         q = np.clip(home[i] + rng.uniform(-0.02, 0.02), *model.jnt_range[j.id])
         data.qpos[model.jnt_qposadr[j.id]] = q
         data.ctrl[i] = q
+
+
+def reset_tabletop(model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
+    """Home pose with small joint noise; objects at random non-overlapping spots with random yaw."""
+    reset_robot(model, data, rng)
     placed: list[np.ndarray] = []
     for o in TABLE_OBJECTS:
         r = get_object(o).radius

@@ -15,11 +15,9 @@ from typing import Final
 import mujoco
 import numpy as np
 
-from services.common import embodiment as emb
-from sim import robot
 from sim.hand import WORLD_CONTYPE
 from sim.objects import TUBE, tube_body
-from sim.scenes.tabletop import TABLE_TOP, tabletop_xml
+from sim.scenes.tabletop import TABLE_TOP, reset_robot, tabletop_xml
 
 CLEARANCE: Final = 0.002
 """Radial clearance of a slot around the tube, m."""
@@ -102,20 +100,10 @@ def slot_bottom(model: mujoco.MjModel, data: mujoco.MjData, i: int) -> np.ndarra
     return data.site_xpos[model.site(slot_site(i)).id].copy()
 
 
-def _reset_robot(model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
-    """Home pose with joint noise of 0.02 rad, targets on it."""
-    mujoco.mj_resetData(model, data)
-    home = np.array(robot.home_pose())
-    for i, name in enumerate(emb.JOINT_NAMES):
-        j = model.joint(name).id
-        q = np.clip(home[i] + rng.uniform(-0.02, 0.02), *model.jnt_range[j])
-        data.qpos[model.jnt_qposadr[j]] = q
-        data.ctrl[i] = q
-
 
 def reset_tubes(model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
     """Home pose with small joint noise; the rack jittered in place and yaw; the tube inverted in a random source."""
-    _reset_robot(model, data, rng)
+    reset_robot(model, data, rng)
     x, y = RACK_CENTER
     dx, dy = rng.uniform(-JITTER_XY, JITTER_XY, size=2)
     yaw = rng.uniform(-JITTER_YAW, JITTER_YAW)
