@@ -201,7 +201,8 @@ class ChargerSpec:
         body_half: ``(x, y, z)`` half sizes of the body box, m.
         prong_half: ``(x, y, z)`` half sizes of one blade: thickness, length, width, m.
         prong_pitch: centre distance between the two blades along ``x``, m.
-        prong_z: height of the blades' centres in the charger frame, m (below the centre: room for the hand).
+        prong_z: height of the blades' centres in the charger frame, m (0: centred on the face, near the height where
+            a top-down pinch holds the body, so the insertion force turns it little in the hand).
         mass: kg (the body's; the prongs are light metal and folded into it).
         friction: sliding friction of the plastic body.
         prong_friction: sliding friction of the blades.
@@ -301,12 +302,19 @@ def tube_body(spec: TubeSpec, pos: str, quat: str = "1 0 0 0") -> str:
 
 @dataclass(frozen=True)
 class PeelerSpec:
-    """A Y-peeler for ``apple_peeling``: a round handle along the body's z, a yoke, and a blade bar along x.
+    """A Y-peeler for ``apple_peeling``: a round handle along the body's z, a neck up from its top, a shank out
+    along the body's +y, and a fork holding the blade bar along x at the shank's end.
+
+    Held upright in a fist, the blade sits ``blade_reach`` ahead of the handle's axis and ``blade_height``
+    above its end, so the fist stays clear of the apple and of the hand holding it; the shank points at the
+    surface, so the normal force pushes the handle into the palm rather than twisting it in the grip.
 
     Attributes:
         handle_length, handle_radius: the handle capsule, from the body origin up, m.
         blade_half, blade_radius: the blade bar's half-length (along x) and radius, m.
-        blade_height: the blade bar's height above the body origin, m.
+        blade_height: the shank's and the blade bar's height above the body origin, m.
+        blade_reach: the blade bar's offset along the body's +y from the handle's axis, m.
+        fork: the fork's depth behind the blade bar, m.
         mass: kg. friction: the blade's sliding friction (a wet apple's skin under steel is slippery).
     """
 
@@ -314,7 +322,9 @@ class PeelerSpec:
     handle_radius: float = 0.011
     blade_half: float = 0.03
     blade_radius: float = 0.002
-    blade_height: float = 0.17
+    blade_height: float = 0.13
+    blade_reach: float = 0.08
+    fork: float = 0.02
     mass: float = 0.06
     friction: float = 0.3
 
@@ -326,22 +336,20 @@ PEELER_BLADE: Final = "peeler_blade"
 
 def peeler_body(spec: PeelerSpec, pos: str) -> str:
     """MJCF body with a free joint named ``peeler``; the blade geom is ``peeler_blade``."""
-    hl, hr, bh, bz = spec.handle_length, spec.handle_radius, spec.blade_half, spec.blade_height
+    hl, hr, bh, bz, y = spec.handle_length, spec.handle_radius, spec.blade_half, spec.blade_height, spec.blade_reach
+    yf = y - spec.fork
+    steel = 'class="object" type="capsule" size="0.0025" rgba="0.7 0.7 0.75 1"'
+    rods = [(0, 0, hl, 0, 0, bz), (0, 0, bz, 0, yf, bz), (-bh, yf, bz, bh, yf, bz)]  # neck, shank, fork's base
+    rods += [(s * bh, yf, bz, s * bh, y - 0.003, bz) for s in (-1, 1)]  # the fork's arms, short of the bar's front
+    frame = "".join(f'<geom {steel} fromto="{" ".join(f"{v:.4g}" for v in r)}"/>' for r in rods)
     f = f'friction="{spec.friction:.4g} 0.005 0.0001"'
-    yoke = "".join(
-        f'<geom class="object" type="capsule" fromto="{s * bh:.4g} 0 {hl:.4g} {s * bh:.4g} 0 {bz:.4g}" size="0.0025" '
-        'rgba="0.7 0.7 0.75 1"/>'
-        for s in (-1, 1)
-    )
     return (
         f'<body name="{PEELER_BODY}" pos="{pos}"><freejoint name="{PEELER_BODY}"/>'
-        f'<inertial pos="0 0 {0.5 * hl:.4g}" mass="{spec.mass:.4g}" diaginertia="6e-5 6e-5 5e-6"/>'
+        f'<inertial pos="0 0 {0.5 * hl:.4g}" mass="{spec.mass:.4g}" diaginertia="8e-5 6e-5 2e-5"/>'
         f'<geom name="peeler_handle" class="object" type="capsule" fromto="0 0 {hr:.4g} 0 0 {hl:.4g}" '
-        f'size="{hr:.4g}" rgba="0.15 0.45 0.2 1" friction="1.0 0.01 0.0002"/>'
-        f'<geom class="object" type="capsule" fromto="{-bh:.4g} 0 {hl:.4g} {bh:.4g} 0 {hl:.4g}" size="0.0025" '
-        'rgba="0.7 0.7 0.75 1"/>'
-        f"{yoke}"
-        f'<geom name="{PEELER_BLADE}" class="object" type="capsule" fromto="{-bh:.4g} 0 {bz:.4g} {bh:.4g} 0 {bz:.4g}" '
-        f'size="{spec.blade_radius:.4g}" condim="3" {f} rgba="0.85 0.85 0.9 1"/>'
+        f'size="{hr:.4g}" rgba="0.15 0.45 0.2 1" friction="1.0 0.01 0.0002"/>{frame}'
+        f'<geom name="{PEELER_BLADE}" class="object" type="capsule" '
+        f'fromto="{-bh:.4g} {y:.4g} {bz:.4g} {bh:.4g} {y:.4g} '
+        f'{bz:.4g}" size="{spec.blade_radius:.4g}" condim="3" {f} rgba="0.85 0.85 0.9 1"/>'
         "</body>"
     )

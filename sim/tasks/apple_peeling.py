@@ -76,7 +76,7 @@ class ApplePeeling(SimTask):
         }
 
     def expert(self, seed: int) -> Expert:
-        self._expert = PeelExpert(self.sim, self.expert_config, self.copilot_target)
+        self._expert = PeelExpert(self.sim, self.expert_config, self.copilot_target, lambda: self.ring.peeled)
         return self._expert
 
 

@@ -45,10 +45,15 @@ class Rotator(abc.ABC):
         """Release what the rotator holds (a stream); the default holds nothing."""
 
 
-def solve_arm(sim: Simulator, side: emb.Side, q0: np.ndarray, goal: ik.PalmGoal, iters: int = 30) -> np.ndarray:
-    """``[7]`` arm joints that put ``side``'s palm site at ``goal``, the torso where the sim has it (DLS IK)."""
+def solve_arm(sim: Simulator, side: emb.Side, q0: np.ndarray, goal: ik.PalmGoal, iters: int = 30,
+              scratch: mujoco.MjData | None = None) -> np.ndarray:  # fmt: skip
+    """``[7]`` arm joints that put ``side``'s palm site at ``goal``, the torso where the sim has it (DLS IK).
+
+    ``scratch`` is an ``MjData`` of ``sim.model`` the solve may overwrite (a caller that solves every tick
+    passes its own to skip the allocation); None makes a fresh one. The sim's own data is only read.
+    """
     m = sim.model
-    d = mujoco.MjData(m)
+    d = scratch if scratch is not None else mujoco.MjData(m)
     d.qpos[:] = sim.data.qpos
     joints = tuple(emb.JOINT_NAMES[emb.arm_slice(side)])
     qadr, dadr = ik.chain_dofs(m, joints)
@@ -84,9 +89,12 @@ class LocalRotate(Rotator):
 
     def __init__(self, ticks: int = 40) -> None:
         self.ticks = ticks
+        self._scratch: mujoco.MjData | None = None
 
     def phase(self, sim: Simulator, step: float) -> Iterator[Targets]:
         m, d = sim.model, sim.data
+        if self._scratch is None or self._scratch.model is not m:
+            self._scratch = mujoco.MjData(m)
         site = m.site("left_palm_center").id
         pos0, rot0 = d.site_xpos[site].copy(), d.site_xmat[site].reshape(3, 3).copy()
         pivot = d.xpos[m.body("apple").id].copy()
@@ -96,7 +104,7 @@ class LocalRotate(Rotator):
             turn = _rot_z((3 * s * s - 2 * s**3) * step)
             rot = turn @ rot0
             goal = ik.PalmGoal(pivot + turn @ (pos0 - pivot), tuple(rot[:, 0]), tuple(rot[:, 2]))
-            q = solve_arm(sim, "left", q, goal)
+            q = solve_arm(sim, "left", q, goal, scratch=self._scratch)
             yield Targets(q.copy(), None)
         for _ in range(10):
             yield Targets(q.copy(), None)
