@@ -72,7 +72,6 @@ def gear_qpos(model: mujoco.MjModel, gear: str) -> slice:
     return slice(adr, adr + 7)
 
 
-
 def reset_gears(model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
     """Home pose with small joint noise (as ``tabletop``); gears flat on the table at random spots, random yaw."""
     reset_robot(model, data, rng)

@@ -100,7 +100,6 @@ def slot_bottom(model: mujoco.MjModel, data: mujoco.MjData, i: int) -> np.ndarra
     return data.site_xpos[model.site(slot_site(i)).id].copy()
 
 
-
 def reset_tubes(model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
     """Home pose with small joint noise; the rack jittered in place and yaw; the tube inverted in a random source."""
     reset_robot(model, data, rng)

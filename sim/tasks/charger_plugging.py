@@ -8,8 +8,8 @@ tips on their slot lines within :data:`ALIGN_TOL` and at most :data:`ALIGN_NEAR`
 :data:`ALIGN_ANGLE` of the axis), *inserted* (the success rule).
 
 The expert (:class:`~sim.tasks.charger_expert.ChargerExpert`) drives the right arm by IK on the palm site and
-the hand by the cupping synergy, through joint targets only, and inserts under a force guard with a spiral
-search.
+the hand by a top-down pinch (:func:`sim.hand.charger_pinch`), through joint targets only, and inserts under a
+force guard with a spiral search.
 """
 
 from __future__ import annotations

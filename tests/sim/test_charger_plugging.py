@@ -1,4 +1,4 @@
-"""``charger_plugging``: seeded reset, the insertion rule, real slot clearance, and the force-guarded insertion."""
+"""``charger_plugging``: seeded reset, the insertion rule, real slot clearance, the guarded insertion, the expert."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ from sim.objects import CHARGER
 from sim.scenes import charger as scene
 from sim.tasks.base import joint_targets
 from sim.tasks.charger_expert import ChargerExpert, ChargerExpertConfig
-from sim.tasks.charger_plugging import ChargerPlugging, insertion_depth
+from sim.tasks.charger_plugging import INSERTED_M, ChargerPlugging, insertion_depth
+from sim.tasks.rollout import run_expert
 
 
 @pytest.fixture(scope="module")
@@ -121,3 +122,31 @@ def test_misaligned_insertion_is_stopped_by_force_not_geometry(task: ChargerPlug
             break
     assert deepest < 0.001
     assert "jam" in expert.log or task.success(), expert.log
+
+
+def _run(
+    task: ChargerPlugging, seed: int, cfg: ChargerExpertConfig | None = None, max_steps: int | None = None
+) -> ChargerExpert:
+    """One expert episode on ``seed`` to ``max_steps`` (the task's limit) or 1 s after the first success."""
+    made: list[ChargerExpert] = []
+    task.expert = lambda s: made.append(ChargerExpert(task.sim, cfg)) or made[-1]  # type: ignore[method-assign]
+    run_expert(task, seed, max_steps=max_steps)
+    return made[-1]
+
+
+def test_expert_pinches_and_plugs_one_seed() -> None:
+    task = ChargerPlugging()
+    expert = _run(task, 0)
+    assert task.success() and task.progress() == 1.0, expert.log
+    assert "inserted" in expert.log and "regrasp" not in expert.log
+    assert task.metrics()["insertion_depth_m"] >= INSERTED_M
+
+
+def test_offset_straight_push_jams_where_the_guarded_search_plugs_in() -> None:
+    """Believing the socket 1.5 mm off along the blades' thin axis (seed 0): the position-only push ends short
+    of the slots, the force-guarded insertion with its spiral search gets the prongs in."""
+    task = ChargerPlugging()
+    push = _run(task, 0, ChargerExpertConfig(insert_offset=(0.0015, 0.0), force_guard=False), max_steps=700)
+    assert not task.success() and task.max_depth < 0.002, push.log
+    guarded = _run(task, 0, ChargerExpertConfig(insert_offset=(0.0015, 0.0)), max_steps=700)
+    assert task.success() and "jam" in guarded.log, guarded.log
