@@ -279,16 +279,16 @@ def charger_pinch(half_aperture: float) -> dict[str, float]:
 
 
 PEEL_POWER_GRASP: Final[dict[str, float]] = {
-    **{f"{f}_mcp_fe": 1.1 for f in ("index", "middle", "ring", "pinky")},
-    **{f"{f}_pip": 1.5 for f in ("index", "middle", "ring", "pinky")},
-    **{f"{f}_dip": 1.0 for f in ("index", "middle", "ring", "pinky")},
+    **{f"{f}_mcp_fe": 1.4 for f in ("index", "middle", "ring", "pinky")},
+    **{f"{f}_pip": 1.8 for f in ("index", "middle", "ring", "pinky")},
+    **{f"{f}_dip": 1.3 for f in ("index", "middle", "ring", "pinky")},
     "thumb_cmc_fe": 0.9,
     "thumb_cmc_aa": 0.6,
     "thumb_mcp_fe": 0.7,
     "thumb_ip": 0.7,
 }
-"""The :func:`peel_power_grasp` closed posture (rad): the four fingers wrap past a 22 mm handle lying across
-the palm, the thumb closes over the index (the PD's torque limit, not the posture, sets the grip)."""
+"""The :func:`peel_power_grasp` closed posture (rad): the four fingers curl past where they meet a 22 mm handle
+lying across the palm, the thumb closes over the index, so the PD keeps pressing (its torque limit sets the grip)."""
 
 
 def peel_power_grasp(closure: float) -> dict[str, float]:

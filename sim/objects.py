@@ -347,7 +347,7 @@ def peeler_body(spec: PeelerSpec, pos: str) -> str:
         f'<body name="{PEELER_BODY}" pos="{pos}"><freejoint name="{PEELER_BODY}"/>'
         f'<inertial pos="0 0 {0.5 * hl:.4g}" mass="{spec.mass:.4g}" diaginertia="8e-5 6e-5 2e-5"/>'
         f'<geom name="peeler_handle" class="object" type="capsule" fromto="0 0 {hr:.4g} 0 0 {hl:.4g}" '
-        f'size="{hr:.4g}" rgba="0.15 0.45 0.2 1" friction="1.0 0.01 0.0002"/>{frame}'
+        f'size="{hr:.4g}" rgba="0.15 0.45 0.2 1" condim="4" friction="1.5 0.01 0.0002"/>{frame}'
         f'<geom name="{PEELER_BLADE}" class="object" type="capsule" '
         f'fromto="{-bh:.4g} {y:.4g} {bz:.4g} {bh:.4g} {y:.4g} '
         f'{bz:.4g}" size="{spec.blade_radius:.4g}" condim="3" {f} rgba="0.85 0.85 0.9 1"/>'

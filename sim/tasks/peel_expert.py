@@ -39,6 +39,9 @@ class PeelExpertConfig:
     """Geometry (m, rad), speeds (m/s), forces (N) and counts of the scripted peeling."""
 
     approach: float = 0.05  # pre-grasp palm offset from the handle along -y
+    grasp_height: float = 0.075  # the palm site above the holder's top at the grasp
+    grasp_gap: float = 0.024  # the palm site to the handle's axis, along the palm normal
+    grasp_along: float = 0.03  # the handle's axis ahead of the palm site, along the fingers
     lift: float = 0.12
     lat_start: float = 0.6  # stroke up from this latitude of the apple's core sphere ...
     lat_end: float = 1.05  # ... to this one (the band's upper part, above the left fingertips)
@@ -51,7 +54,7 @@ class PeelExpertConfig:
     turn_range: tuple[float, float] = (-0.9, 1.4)  # how far the left palm turns the apple from the start
     max_turn: float = 2 * np.pi / 8
     strokes_max: int = 24
-    lost: float = 0.03  # the blade this far from where the grasp put it in the palm's frame: peeler lost
+    lost: float = 0.05  # the blade this far from where the grasp put it in the palm's frame: peeler lost
     move_speed: float = 0.25
 
 
@@ -204,7 +207,8 @@ class PeelExpert(Expert):
         """Open hand beside the handle, in until the palm meets it, close the power grasp, lift out."""
         self.log.append("grasp")
         x, y = scene.HOLDER_XY
-        at = np.array([x - 0.01, y - PEELER.handle_radius - 0.011, scene.HOLDER_TOP + 0.055])
+        cfg = self.cfg
+        at = np.array([x - cfg.grasp_along, y - cfg.grasp_gap, scene.HOLDER_TOP + cfg.grasp_height])
         yield from self._move(at - [0, self.cfg.approach, 0])
         yield from self._move(at, speed=0.08)
         yield from self._shape(at, _hand(sim_hand.peel_power_grasp(1.0)), ticks=40)

@@ -1,4 +1,5 @@
-"""``apple_peeling``: the peel model on hand-built contacts, PCR, the seeded reset, and both rotation steps."""
+"""``apple_peeling``: the peel model on hand-built contacts, PCR, the seeded reset, both rotation steps and the
+expert's first stroke."""
 
 from __future__ import annotations
 
@@ -104,3 +105,12 @@ def test_copilot_rotate_streams_and_applies_targets(sim: Simulator) -> None:
         assert not np.allclose(sim.data.ctrl[emb.LEFT_HAND], before)
     finally:
         server.stop()
+
+
+def test_expert_peels_a_patch_on_seed_2() -> None:
+    from sim.tasks import make_task
+    from sim.tasks.rollout import run_expert
+
+    task = make_task("apple_peeling")
+    result = run_expert(task, seed=2, max_steps=400)  # grasp, lift and the first stroke
+    assert result.metrics["patches_peeled"] >= 1
