@@ -298,3 +298,19 @@ def peel_power_grasp(closure: float) -> dict[str, float]:
     for joint, q in PEEL_POWER_GRASP.items():
         out[joint] = c * q
     return out
+
+
+def tube_pinch(half_aperture: float) -> dict[str, float]:
+    """:func:`pinch` that keeps closing below its 10 mm anchor, for a squeeze that loads an 18 mm tube harder.
+
+    Below 10 mm each joint goes on along the 10–20 mm anchors' slope, clipped to its range; the fingers stop on
+    the glass long before, so a smaller ``half_aperture`` only raises the PD's grip torque.
+    """
+    out = pinch(max(half_aperture, 0.010))
+    if half_aperture >= 0.010:
+        return out
+    (_, lo), (_, hi) = _PINCH_ANCHORS[-1], _PINCH_ANCHORS[-2]
+    for k, joint in enumerate(_PINCH_JOINTS):
+        q = lo[k] + (0.010 - half_aperture) * (lo[k] - hi[k]) / 0.010
+        out[joint] = float(np.clip(q, JOINT_SPECS[joint].lo, JOINT_SPECS[joint].hi))
+    return out

@@ -188,6 +188,12 @@ def pinch(half_aperture: float) -> np.ndarray:
     return np.array([shape[s] for s in emb.HAND_JOINT_SUFFIXES])
 
 
+def tube_pinch(half_aperture: float) -> np.ndarray:
+    """``[22]`` hand targets of :func:`sim.hand.tube_pinch` (the pinch that keeps closing below 10 mm)."""
+    shape = sim_hand.tube_pinch(half_aperture)
+    return np.array([shape[s] for s in emb.HAND_JOINT_SUFFIXES])
+
+
 def rotation(v: np.ndarray) -> np.ndarray:
     """``[3, 3]`` rotation about ``v``'s direction by ``|v|`` rad."""
     angle = float(np.linalg.norm(v))

@@ -1,23 +1,24 @@
-"""The scripted tube-rearranging operator: the right hand lifts the tube and turns it level, the left takes it,
-stands it upright and inserts it.
+"""The scripted tube-rearranging operator: the right hand lifts the tube and turns it upright, the left takes it
+from above and inserts it.
 
-Both hands hold the tube with the tripod pinch (:func:`sim.hand.pinch`) *across the fingertips*: the tube runs
-along the hand's ``y`` axis, index and middle on one side of it, the thumb on the other (:func:`~sim.tasks.
-tube_arms.side_frame`). The contacts are spread along the tube, so the grip resists turning about the fingers'
-axis too; a pinch with the tube along the palm normal lets it swing freely about the grip line. The half turn
-the tube needs (inverted to upright) is split into two quarter turns about the fingers' axis, one per hand, each
-between palm frames the arm reaches (palm beside the tube, palm down), so neither hand needs a palm-up pose.
+The right hand holds the tube with the tripod pinch (:func:`sim.hand.pinch`) *across the fingertips*: the tube
+runs along the hand's ``y`` axis, index and middle on one side of it, the thumb on the other (:func:`~sim.tasks.
+tube_arms.side_frame`), so the contacts are spread along the tube. The whole half turn (inverted to upright) is the
+right's: two quarter turns about the fingers' axis, palm beside the tube, then palm down, then a handshake pose
+(palm toward the midline, thumb up), so no hand needs a palm-up pose. The left then pinches the standing tube from
+above, palm down, near its open end (the gear expert's top-down pinch): once the right lets go the tube hangs
+from that pinch, which turns with the palm.
 
-1. Right: palm facing the midline, fingers forward, pinch the inverted tube near its closed end (the hand above
-   the grip, clear of the rack) and lift it out; a pick that leaves it behind or tipped is redone.
-2. Right: carry it to the handover, turning palm-down: the tube lies level along ``+y``, open end toward the left.
-3. Left: palm down, pinch it near its open end from above; the right opens, rises and moves away.
-4. Left: turn palm-facing-right (a quarter turn about the fingers): the tube stands upright, open end up. Carry
-   it over the target slot, stand its axis vertical (turning the palm by the observed tilt), re-aim from where
-   the tube really is, and descend slowly under a force guard: the vertical palm force from the left arm's
-   torques, ``f = -(J^T)^+ (tau - tau_0)``, and the pad-load change, each against a baseline that follows slow
-   drift. Resistance before the slot bottom is a jam: back off and try the next point of a sunflower spiral
-   around the slot's axis; resistance near the bottom is the seat. Then release and back away.
+1. Right: palm beside the tube, fingers forward, pinch the inverted tube near its closed end (the hand above the
+   grip, clear of the rack) and lift it out; a pick that leaves it behind or tipped is redone.
+2. Right: carry it to the handover, turning palm-down, then on to the handshake pose: the tube stands upright,
+   open end up; the palm then turns by the tube's observed tilt.
+3. Left: palm down, pinch it near its open end from above; the right opens and backs away.
+4. Left: carry it over the target slot, stand its axis vertical (turning the palm by the observed tilt), re-aim
+   from where the tube really is, and descend slowly under a force guard: the vertical palm force from the left
+   arm's torques, ``f = -(J^T)^+ (tau - tau_0)``, and the pad-load change, each against a baseline that follows
+   slow drift. Resistance before the slot bottom is a jam: back off and try the next point of a sunflower spiral
+   around the slot's axis; resistance near the bottom is the seat. Then release and rise.
 """
 
 from __future__ import annotations
@@ -33,11 +34,13 @@ from sim.objects import TUBE
 from sim.scenes import tubes as scene
 from sim.simulator import Simulator
 from sim.tasks.base import ExpertCommand
-from sim.tasks.tube_arms import DT, TwoPalms, pinch, rotvec, side_frame
+from sim.tasks.tube_arms import DT, TwoPalms, pinch, rotvec, side_frame, tube_pinch
 
 GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
 TIP_RADIUS = 0.009  # fingertip capsule radius, m: the pinch's tip sites stop this far outside the glass
 UP, LEVEL = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
+PALM_DOWN = np.diag([1.0, -1.0, -1.0])
+"""The palm frame with the fingers along world +x and the palm facing down."""
 
 
 @dataclass(frozen=True)
@@ -45,12 +48,13 @@ class TubeExpertConfig:
     """Geometry (m), speeds (m/s), forces (N) and timing of the scripted rearrangement."""
 
     right_grip: float = 0.022  # the right's pinch centre this far along the axis from the closed end
-    left_grip: float = 0.024  # the left's pinch centre this far along the axis from the open end
+    left_grip: float = 0.040  # the left's pinch centre this far below the open end (10 mm above the tube's centre)
     standoff: float = 0.0  # the palm stops this much short of the pinch centre's depth (along its normal)
     preshape: float = 0.012  # pinch opened this far past the glass before it closes around it
     squeeze: float = 0.010  # pinch closed this far inside the glass
+    left_squeeze: float = 0.018  # the left's :func:`~sim.hand.tube_pinch` closed this far inside the glass
     pick_tries: int = 3
-    max_tilt: float = 0.5  # rad: a lifted tube tipped further than this from inverted is a failed pick
+    max_tilt: float = 0.5  # rad: a lifted tube tipped further than this from inverted (or presented) is a failure
     hover: float = 0.06  # the palm's approach distance before a grasp
     lift: float = 0.07  # the right palm rises this far after the pinch (the slot is 40 mm deep)
     handover: tuple[float, float, float] = (0.38, -0.07, 0.95)  # right palm site at the handover
@@ -58,6 +62,7 @@ class TubeExpertConfig:
     align: float = 0.005  # tube bottom above the rack top where an insertion try starts
     move_speed: float = 0.25
     turn_speed: float = 0.10  # palm path speed while a hand turns the held tube
+    carry_speed: float = 0.05  # the left's palm speed carrying the hanging tube to the target
     descend_speed: float = 0.015
     jam_force: float = 3.0
     jam_tactile: float = 2.0
@@ -150,24 +155,32 @@ class TubeExpert(TwoPalms):
         return False
 
     def _present(self) -> Generator[ExpertCommand, None, bool]:
-        """Right: to the handover, turning palm-down, so the tube lies level with its open end toward the left."""
+        """Right: to the handover, turning palm-down (the tube level), then to the handshake pose (the tube upright,
+        open end up), then by the tube's observed tilt."""
         self.log.append("present")
         right = self.arms["right"]
         turn = rotvec(side_frame(LEVEL, -UP) @ right.rot.T)
-        yield from self._move("right", np.array(self.cfg.handover), speed=self.cfg.turn_speed, turn=turn, settle=25)
-        _, u = self.tube()
-        return bool(u[1] > np.cos(self.cfg.max_tilt) and self._held("right"))
+        yield from self._move("right", np.array(self.cfg.handover), speed=self.cfg.turn_speed, turn=turn, settle=10)
+        turn = rotvec(side_frame(UP, LEVEL) @ right.rot.T)
+        yield from self._move("right", right.goal, speed=self.cfg.turn_speed, turn=turn, settle=25)
+        for _ in range(2):  # the grip lets the tube turn a little: stand it up from where it really is
+            yield from self._move("right", right.goal, speed=0.05, turn=self._tilt(), settle=15)
+        return bool(self.tube()[1][2] > np.cos(self.cfg.max_tilt) and self._held("right"))
 
     def _handover(self) -> Generator[ExpertCommand, None, bool]:
-        """Left: pinch the level tube near its open end from above; right: open, rise and move away."""
+        """Left: palm down, pinch the standing tube near its open end from above; right: open and back away."""
         self.log.append("handover")
         left, right = self.arms["left"], self.arms["right"]
-        yield from self._move("left", np.array([*left.goal[:2], self.palm("right")[2] + self.cfg.hover]), settle=0)
-        yield from self._grasp("left", side_frame(self.tube()[1], -UP), TUBE.length - self.cfg.left_grip)
+        grip = TUBE.length - self.cfg.left_grip
+        yield from self._shape("left", self._open_pinch(), ticks=15)
+        above = self._grip_palm("left", PALM_DOWN, self._on_axis(grip)) + [0, 0, self.cfg.hover]
+        yield from self._move("left", above, turn=rotvec(PALM_DOWN @ left.rot.T))
+        yield from self._move("left", self._grip_palm("left", PALM_DOWN, self._on_axis(grip)), speed=0.06)
+        yield from self._shape("left", tube_pinch(TUBE.radius + TIP_RADIUS - self.cfg.left_squeeze), ticks=40)
         yield from self._hold(10)
         yield from self._shape("right", self._open_pinch(), ticks=20)
-        yield from self._move("right", right.goal + [0, 0, 0.06], speed=0.1, settle=0)
-        yield from self._move("right", right.goal + [-0.05, -0.15, 0.0], settle=5)
+        yield from self._move("right", right.goal - 0.05 * right.rot[:, 2], speed=0.1, settle=0)
+        yield from self._move("right", right.goal + [-0.05, -0.10, -0.05], settle=5)
         return self._held("left")
 
     def _over_slot(self, height: float, shift: np.ndarray) -> np.ndarray:
@@ -187,9 +200,8 @@ class TubeExpert(TwoPalms):
         ``gave_up``."""
         self.log.append("carry")
         left = self.arms["left"]
-        turn = rotvec(side_frame(UP, LEVEL) @ left.rot.T)
-        yield from self._move("left", left.goal + [0, 0, 0.03], speed=self.cfg.turn_speed, turn=turn)
-        yield from self._move("left", self._over_slot(self.cfg.carry, np.zeros(3)))
+        over = self._over_slot(self.cfg.carry, np.zeros(3))
+        yield from self._move("left", over, speed=self.cfg.carry_speed, settle=30)
         for k in range(self.cfg.search_tries):
             if not self._held("left"):
                 return "dropped"
@@ -197,7 +209,7 @@ class TubeExpert(TwoPalms):
             shift = r * np.array([np.cos(k * GOLDEN_ANGLE), np.sin(k * GOLDEN_ANGLE), 0.0])
             for _ in range(2):  # the grip lets the tube turn a little: re-aim from where it really is
                 yield from self._move("left", left.goal, speed=0.05, turn=self._tilt())
-                yield from self._move("left", self._over_slot(self.cfg.align, shift), speed=0.05)
+                yield from self._move("left", self._over_slot(self.cfg.align, shift), speed=0.05, settle=15)
             outcome = yield from self._descend()
             if not self._held("left"):  # a tube that fell into another slot also ends at the slots' bottom height
                 return "dropped"
@@ -240,9 +252,8 @@ class TubeExpert(TwoPalms):
             arm.integrate = np.ones(3)
 
     def _release(self) -> Iterator[ExpertCommand]:
-        """Left: open, back away along the palm normal, then rise."""
+        """Left: open and rise."""
         self.log.append("release")
         left = self.arms["left"]
         yield from self._shape("left", self._open_pinch(), ticks=20)
-        yield from self._move("left", left.goal - 0.04 * left.rot[:, 2], speed=0.1, settle=0)
-        yield from self._move("left", left.goal + [0, 0, 0.08])
+        yield from self._move("left", left.goal + [0, 0, 0.08], speed=0.1)

@@ -9,7 +9,7 @@ hand touching it), *handed over* (the left hand touching it and the right not, t
 *inserted* (the success rule; it implies the other two), a third each.
 
 The expert (:class:`~sim.tasks.tube_expert.TubeExpert`) drives both arms by IK on their palm sites and both hands
-by the tripod pinch, through joint targets only.
+by the tripod pinch (the left by :func:`sim.hand.tube_pinch`), through joint targets only.
 """
 
 from __future__ import annotations

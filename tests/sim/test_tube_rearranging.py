@@ -101,6 +101,6 @@ def test_slot_clearance_is_real_geometry(task: TubeRearranging, dx: float, rests
 
 
 def test_expert_hands_the_tube_over(task: TubeRearranging) -> None:
-    """Seed 0 (source slot 2): the right picks the tube and turns it level, the left takes it from above."""
+    """Seed 0: the right picks the tube and stands it upright, the left takes it from above."""
     res = run_expert(task, seed=0, max_steps=MAX_STEPS)
     assert res.metrics["picked"] == 1.0 and res.metrics["handed_over"] == 1.0, res.metrics
