@@ -76,7 +76,9 @@ class ApplePeeling(SimTask):
         }
 
     def expert(self, seed: int) -> Expert:
-        self._expert = PeelExpert(self.sim, self.expert_config, self.copilot_target, lambda: self.ring.peeled)
+        info = self.info
+        self._expert = PeelExpert(self.sim, info.skill, info.axis, self.expert_config, self.copilot_target,
+                                  lambda: self.ring.peeled)  # fmt: skip
         return self._expert
 
 

@@ -20,7 +20,6 @@ import mujoco
 import numpy as np
 
 from services.common import embodiment as emb
-from services.common.skills import TRAINED_SKILL
 from services.common.teleop import Pedals, TeleopTargets
 from sim import hand as sim_hand
 from sim.objects import PEELER, PEELER_BLADE, PEELER_BODY
@@ -29,7 +28,7 @@ from sim.simulator import SimState, Simulator
 from sim.tasks import ik
 from sim.tasks.base import Expert, ExpertCommand
 from sim.tasks.peel_model import blade_contacts
-from sim.tasks.peel_rotate import ROTATE_AXIS, CopilotRotate, LocalRotate, Rotator, solve_arm
+from sim.tasks.peel_rotate import CopilotRotate, LocalRotate, Rotator, solve_arm
 
 DT = 1.0 / emb.CONTROL_HZ
 
@@ -66,13 +65,22 @@ class PeelExpert(Expert):
         cfg: settings (default :class:`PeelExpertConfig`).
         copilot_target: a copilot server's ``HOST:PORT``: turn the apple with :class:`CopilotRotate`; None:
             :class:`LocalRotate`.
+        skill, axis: the copilot skill and axis the left pedal hands over (the task's ``TaskInfo``).
         peeled: reads which patches are off (``[patches]`` bool; the task's ring, a privileged reading).
     """
 
-    def __init__(self, sim: Simulator, cfg: PeelExpertConfig | None = None, copilot_target: str | None = None,
-                 peeled: Callable[[], np.ndarray] | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        sim: Simulator,
+        skill: str,
+        axis: str,
+        cfg: PeelExpertConfig | None = None,
+        copilot_target: str | None = None,
+        peeled: Callable[[], np.ndarray] | None = None,
+    ) -> None:
         self.sim, self.cfg = sim, cfg or PeelExpertConfig()
-        self.rotator: Rotator = CopilotRotate(copilot_target) if copilot_target else LocalRotate()
+        self.skill, self.axis = skill, axis
+        self.rotator: Rotator = CopilotRotate(copilot_target, skill, axis) if copilot_target else LocalRotate()
         self.peeled = peeled or (lambda: np.zeros(8, dtype=bool))
         self.strokes = self.rotations = 0
         self.turned = 0.0
@@ -148,7 +156,7 @@ class PeelExpert(Expert):
             q[emb.LEFT_ARM] = self._left_arm
         if self._left_hand is not None:
             q[emb.LEFT_HAND] = self._left_hand
-        pedals = Pedals(self._pedal, False, TRAINED_SKILL, ROTATE_AXIS)
+        pedals = Pedals(self._pedal, False, self.skill, self.axis)
         return ExpertCommand(TeleopTargets(arm=q[emb.ARM], hand=q[emb.HAND], body=q[emb.BODY]), pedals)
 
     def _move(self, goal: Callable[[], np.ndarray] | np.ndarray, speed: float | None = None,

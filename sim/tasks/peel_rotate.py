@@ -17,12 +17,10 @@ import mujoco
 import numpy as np
 
 from services.common import embodiment as emb
-from services.common.skills import TRAINED_SKILL
 from services.common.types import HandObservation
 from sim.simulator import Simulator
 from sim.tasks import ik
 
-ROTATE_AXIS = "z+"
 """Counter-clockwise from above: the apple's patches pass under the blade in increasing azimuth."""
 
 
@@ -119,14 +117,18 @@ class CopilotRotate(Rotator):
 
     Args:
         target: ``HOST:PORT`` of the copilot server.
+        skill, axis: the copilot skill and axis the left hand gets (the task's, ``TaskInfo.skill``/``axis``).
         seconds_per_rad: how long a phase runs per rad of ``step`` (the skill has no notion of a step).
         hz: the skill's observation rate.
     """
 
-    def __init__(self, target: str, seconds_per_rad: float = 4.0, hz: float = 20.0) -> None:
+    def __init__(
+        self, target: str, skill: str, axis: str, seconds_per_rad: float = 4.0, hz: float = 20.0
+    ) -> None:
         from services.common.clients.copilot import CopilotClient
 
         self.client = CopilotClient(target)
+        self.skill, self.axis = skill, axis
         self.seconds_per_rad, self.hz = seconds_per_rad, hz
         self.commands = 0
         """Copilot answers applied so far (over every phase)."""
@@ -141,7 +143,7 @@ class CopilotRotate(Rotator):
                     st = sim.state()
                     last = sim.data.ctrl[emb.LEFT_HAND].copy()
                     obs = HandObservation("left", st.qpos[emb.LEFT_HAND], last, st.tactile[emb.tactile_slice("left")],
-                                          TRAINED_SKILL, ROTATE_AXIS, k // every, st.time)  # fmt: skip
+                                          self.skill, self.axis, k // every, st.time)  # fmt: skip
                     hand = np.asarray(stream.step(obs).target, dtype=float)
                     self.commands += 1
                 yield Targets(None, hand)

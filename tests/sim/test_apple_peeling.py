@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from services.common import embodiment as emb
+from services.common.tasks import task_info
 from sim.scenes import peeling as scene
 from sim.simulator import Simulator
 from sim.tasks.peel_model import BladeContact, PeelConfig, PeelRing, pcr_25
@@ -97,7 +98,8 @@ def test_copilot_rotate_streams_and_applies_targets(sim: Simulator) -> None:
     server = LoopbackServer(CHECKPOINTS)
     try:
         sim.reset(0)
-        rot = CopilotRotate(server.target, seconds_per_rad=1.0)
+        info = task_info("apple_peeling")
+        rot = CopilotRotate(server.target, info.skill, info.axis, seconds_per_rad=1.0)
         before = sim.data.ctrl[emb.LEFT_HAND].copy()
         _run_phase(sim, rot, 0.5)  # 0.5 s: 25 control ticks, 13 observations at 20 Hz
         rot.close()
