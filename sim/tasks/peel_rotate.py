@@ -122,9 +122,7 @@ class CopilotRotate(Rotator):
         hz: the skill's observation rate.
     """
 
-    def __init__(
-        self, target: str, skill: str, axis: str, seconds_per_rad: float = 4.0, hz: float = 20.0
-    ) -> None:
+    def __init__(self, target: str, skill: str, axis: str, seconds_per_rad: float = 4.0, hz: float = 20.0) -> None:
         from services.common.clients.copilot import CopilotClient
 
         self.client = CopilotClient(target)
