@@ -314,3 +314,8 @@ def tube_pinch(half_aperture: float) -> dict[str, float]:
         q = lo[k] + (0.010 - half_aperture) * (lo[k] - hi[k]) / 0.010
         out[joint] = float(np.clip(q, JOINT_SPECS[joint].lo, JOINT_SPECS[joint].hi))
     return out
+
+
+def targets(shape: dict[str, float]) -> np.ndarray:
+    """A grasp shape (joint suffix -> rad, e.g. :func:`pinch`'s) as the ``[22]`` hand target vector of either hand."""
+    return np.array([shape[s] for s in emb.HAND_JOINT_SUFFIXES])

@@ -38,7 +38,7 @@ from sim.scenes.tabletop import TABLE_TOP
 from sim.simulator import SimState, Simulator
 from sim.tasks import ik
 from sim.tasks.base import Expert, ExpertCommand
-from sim.tasks.gear_expert import PALM_DOWN, TIP_RADIUS, _rotation, _rotvec
+from sim.tasks.gear_expert import PALM_DOWN, TIP_RADIUS
 
 DT = 1.0 / emb.CONTROL_HZ
 GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
@@ -167,7 +167,7 @@ class ChargerExpert(Expert):
         the grasp closed on it."""
         pos, rot = self.in_hand()
         slide = np.linalg.norm(pos - self._grip[0])
-        turn = np.linalg.norm(_rotvec(self._grip[1].T @ rot))
+        turn = np.linalg.norm(ik.rotvec(self._grip[1].T @ rot))
         return bool(slide < self.cfg.max_slide and turn < self.cfg.max_turn)
 
     # --- commanding ----------------------------------------------------------------------------
@@ -191,13 +191,13 @@ class ChargerExpert(Expert):
         ``rot`` (default: the current goal frame) is the palm frame to turn to along the way.
         """
         start, rot0 = self.palm(), self._rot.copy()
-        turn = np.zeros(3) if rot is None else _rotvec(rot @ rot0.T)
+        turn = np.zeros(3) if rot is None else ik.rotvec(rot @ rot0.T)
         dist = max(np.linalg.norm(goal - start), 0.05 * np.linalg.norm(turn))  # 0.05 m of path per radian
         n = max(1, int(dist / ((speed or self.cfg.move_speed) * DT)))
         for k in range(1, n + 1 + settle):
             a = min(k / n, 1.0)
             s = 3 * a * a - 2 * a**3
-            self._rot = _rotation(s * turn) @ rot0
+            self._rot = ik.rotation(s * turn) @ rot0
             yield self._command(start + s * (goal - start))
 
     def _shape(self, goal: np.ndarray, hand: np.ndarray, ticks: int = 30) -> Iterator[ExpertCommand]:
@@ -227,7 +227,7 @@ class ChargerExpert(Expert):
         c, r = self.charger()
         c = c + self.cfg.grasp_back * r[:, 1]
         yaw = np.arctan2(r[1, 0], r[0, 0])
-        rot = _rotation(np.array([0.0, 0.0, yaw])) @ PALM_DOWN
+        rot = ik.rotation(np.array([0.0, 0.0, yaw])) @ PALM_DOWN
         top = c[2] + CHARGER.body_half[2] + self.cfg.grasp_gap
         pos = c - rot @ np.array(sim_hand.PINCH_CENTRE)
         return np.array([pos[0], pos[1], top]), rot
@@ -281,10 +281,10 @@ class ChargerExpert(Expert):
         yield from self._move(goal, speed=0.03, settle=10, rot=rot)
         for _ in range(self.cfg.aim_iters):
             err = self._target(shift, self.cfg.standoff) - self.tips()
-            turn = _rotvec(self.charger()[1].T)  # world frame: what would turn the charger to the identity
+            turn = ik.rotvec(self.charger()[1].T)  # world frame: what would turn the charger to the identity
             if np.linalg.norm(err) < self.cfg.aim_tol and np.linalg.norm(turn) < self.cfg.aim_angle:
                 return
-            yield from self._move(self._goal + err, speed=0.03, settle=8, rot=_rotation(turn) @ self._rot)
+            yield from self._move(self._goal + err, speed=0.03, settle=8, rot=ik.rotation(turn) @ self._rot)
 
     def _insert(self) -> Generator[ExpertCommand, None, str]:
         """Carry the charger before the socket and search for the slots: ``inserted``, ``dropped`` or ``gave_up``."""
@@ -363,7 +363,7 @@ class ChargerExpert(Expert):
     def _level(self) -> np.ndarray:
         """The palm-down goal frame with the current heading (the fingers' direction in the table plane)."""
         yaw = np.arctan2(self._rot[1, 0], self._rot[0, 0])
-        return _rotation(np.array([0.0, 0.0, yaw])) @ PALM_DOWN
+        return ik.rotation(np.array([0.0, 0.0, yaw])) @ PALM_DOWN
 
     def _release(self) -> Iterator[ExpertCommand]:
         self.log.append("release")
@@ -374,5 +374,4 @@ class ChargerExpert(Expert):
 
 def _pinch(half_aperture: float) -> np.ndarray:
     """``[22]`` right-hand targets of :func:`sim.hand.charger_pinch` at ``half_aperture`` m."""
-    shape = sim_hand.charger_pinch(half_aperture)
-    return np.array([shape[s] for s in emb.HAND_JOINT_SUFFIXES])
+    return sim_hand.targets(sim_hand.charger_pinch(half_aperture))

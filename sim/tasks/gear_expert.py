@@ -145,7 +145,7 @@ class GearExpert(Expert):
         for k in range(1, n + 1 + settle):
             a = min(k / n, 1.0)
             s = 3 * a * a - 2 * a**3
-            self._rot = _rotation(s * turn) @ rot0
+            self._rot = ik.rotation(s * turn) @ rot0
             yield self._command(start + s * (goal - start))
 
     def _shape(self, goal: np.ndarray, hand: np.ndarray, ticks: int = 30) -> Iterator[ExpertCommand]:
@@ -183,7 +183,7 @@ class GearExpert(Expert):
             self.log.append((g, "reach"))
             z0 = self.gear(g)[2]
             yield from self._shape(self.palm(), _pinch(rim + self.cfg.preshape), ticks=15)
-            level = _rotvec(PALM_DOWN @ self._rot.T)  # back to palm-down from any tilt an insertion left
+            level = ik.rotvec(PALM_DOWN @ self._rot.T)  # back to palm-down from any tilt an insertion left
             yield from self._move(self._grasp_point(g) + [0, 0, self.cfg.hover], turn=level)
             yield from self._move(self._grasp_point(g), speed=0.1)
             yield from self._shape(self._grasp_point(g), _pinch(rim - self.cfg.squeeze), ticks=40)
@@ -285,26 +285,7 @@ class GearExpert(Expert):
 
 def _pinch(half_aperture: float) -> np.ndarray:
     """``[22]`` right-hand targets of the tripod pinch (:func:`sim.hand.pinch`) at ``half_aperture`` m."""
-    shape = sim_hand.pinch(half_aperture)
-    return np.array([shape[s] for s in emb.HAND_JOINT_SUFFIXES])
-
-
-def _rotation(v: np.ndarray) -> np.ndarray:
-    """``[3, 3]`` rotation about ``v``'s direction by ``|v|`` rad (Rodrigues)."""
-    angle = float(np.linalg.norm(v))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]]) / angle
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
-
-
-def _rotvec(rot: np.ndarray) -> np.ndarray:
-    """The rotation vector (axis times angle, rad) of ``[3, 3]`` ``rot`` (angles below pi)."""
-    angle = float(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1.0, 1.0)))
-    if angle < 1e-9:
-        return np.zeros(3)
-    w = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
-    return w / (2 * np.sin(angle)) * angle
+    return sim_hand.targets(sim_hand.pinch(half_aperture))
 
 
 def _open() -> np.ndarray:

@@ -104,3 +104,21 @@ def solve_palm(
         dq = jac.T @ np.linalg.solve(jac @ jac.T + cfg.damping * np.eye(6), err * weights)
         q = np.clip(q + dq, lo, hi)
     return q
+
+
+def rotation(v: np.ndarray) -> np.ndarray:
+    """``[3, 3]`` rotation about ``v``'s direction by ``|v|`` rad (Rodrigues)."""
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]]) / angle
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def rotvec(rot: np.ndarray) -> np.ndarray:
+    """The rotation vector (axis times angle, rad) of ``[3, 3]`` ``rot`` (angles below pi)."""
+    angle = float(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1.0, 1.0)))
+    if angle < 1e-9:
+        return np.zeros(3)
+    w = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
+    return w / (2 * np.sin(angle)) * angle

@@ -219,7 +219,7 @@ class PeelExpert(Expert):
         at = np.array([x - cfg.grasp_along, y - cfg.grasp_gap, scene.HOLDER_TOP + cfg.grasp_height])
         yield from self._move(at - [0, self.cfg.approach, 0])
         yield from self._move(at, speed=0.08)
-        yield from self._shape(at, _hand(sim_hand.peel_power_grasp(1.0)), ticks=40)
+        yield from self._shape(at, sim_hand.targets(sim_hand.peel_power_grasp(1.0)), ticks=40)
         z0 = self._peeler_z()
         yield from self._move(at + [0, 0, self.cfg.lift], speed=0.15)
         self._grip = self.blade_in_palm()
@@ -268,10 +268,6 @@ class PeelExpert(Expert):
         self._pedal = False
         self.turned += step
         self.rotations += 1
-
-
-def _hand(shape: dict[str, float]) -> np.ndarray:
-    return np.array([shape[s] for s in emb.HAND_JOINT_SUFFIXES])
 
 
 __all__ = ["PEELER_BODY", "PeelExpert", "PeelExpertConfig"]

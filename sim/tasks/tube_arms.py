@@ -184,18 +184,17 @@ class TwoPalms(Expert):
 
 def pinch(half_aperture: float) -> np.ndarray:
     """``[22]`` hand targets of the tripod pinch (:func:`sim.hand.pinch`) at ``half_aperture`` m (either hand)."""
-    shape = sim_hand.pinch(half_aperture)
-    return np.array([shape[s] for s in emb.HAND_JOINT_SUFFIXES])
+    return sim_hand.targets(sim_hand.pinch(half_aperture))
 
 
 def tube_pinch(half_aperture: float) -> np.ndarray:
     """``[22]`` hand targets of :func:`sim.hand.tube_pinch` (the pinch that keeps closing below 10 mm)."""
-    shape = sim_hand.tube_pinch(half_aperture)
-    return np.array([shape[s] for s in emb.HAND_JOINT_SUFFIXES])
+    return sim_hand.targets(sim_hand.tube_pinch(half_aperture))
 
 
 def rotation(v: np.ndarray) -> np.ndarray:
-    """``[3, 3]`` rotation about ``v``'s direction by ``|v|`` rad."""
+    """``[3, 3]`` rotation about ``v``'s direction by ``|v|`` rad (MuJoCo's, valid through pi, unlike
+    :func:`sim.tasks.ik.rotvec`'s inverse; the tube's turns reach half a turn)."""
     angle = float(np.linalg.norm(v))
     if angle < 1e-12:
         return np.eye(3)
