@@ -127,8 +127,8 @@ class MujocoBackend(RobotBackend):
         sent = np.clip(np.asarray(target, dtype=np.float32), lim.lower, lim.upper)
         self.sim.step(sent, self.substeps)
         if self._task is not None:
-            self._task.update()
-        if self._objects.size:
+            self._task.update()  # the task tracks its own metrics (lift included)
+        elif self._objects.size:
             lift = float((self.sim.data.xpos[self._objects, 2] - self._z0).max())
             self._max_lift = max(self._max_lift, lift)
         return sent
@@ -160,17 +160,17 @@ class MujocoBackend(RobotBackend):
         return fut
 
     def task_metrics(self) -> dict[str, float]:
-        """The episode's task metrics (``sim/tasks``) over the scene's own: ``max_object_lift_m`` (tabletop objects
-        over their start height); in-hand: ``rotation_rad``, ``dropped``."""
+        """The episode's task metrics (``sim/tasks``) and its progress; without task physics, the scene's own:
+        ``max_object_lift_m`` (tabletop objects over their start height); in-hand: ``rotation_rad``, ``dropped``."""
+        if self._task is not None:
+            measured = {k: round(float(v), 4) for k, v in self._task.metrics().items()}
+            return measured | {"progress": round(float(self._task.progress()), 4)}
         out: dict[str, float] = {}
         if self._objects.size:
             out["max_object_lift_m"] = round(self._max_lift, 4)
         if self.sim.spec.obj is not None:
             out["rotation_rad"] = round(self.sim.rotation("z+"), 4)
             out["dropped"] = float(self.sim.dropped())
-        if self._task is not None:
-            out.update({k: round(float(v), 4) for k, v in self._task.metrics().items()})
-            out["progress"] = round(float(self._task.progress()), 4)
         return out
 
     def info(self) -> dict[str, object]:
