@@ -33,6 +33,7 @@ lock:
 	@$(PY) -m piptools --version >/dev/null 2>&1 || $(PY) -m pip install -q pip-tools
 	$(COMPILE) $(LOCK_EXTRAS) -o $(LOCK) pyproject.toml requirements/torch-cpu.in
 	$(COMPILE) --extra gateway -o requirements/gateway.lock pyproject.toml
+	$(COMPILE) --extra teleop -o requirements/teleop.lock pyproject.toml
 	$(COMPILE) --extra copilot -o requirements/copilot.lock pyproject.toml requirements/torch-cpu.in
 	PIP_CONFIG_FILE=/dev/null PIP_FIND_LINKS= $(COMPILE) --extra vla -o requirements/vla-cuda.lock \
 	  pyproject.toml requirements/torch-cuda.in

@@ -60,6 +60,7 @@ _MOUNTS: list[tuple[str, str, str, str, str]] = [
     ("serve", "vla", "services.vla_server.cli", "app", "Serve MoDE-VLA over gRPC."),
     ("serve", "copilot", "services.copilot_server.cli", "serve_app", "Serve IMCopilot skills over gRPC."),
     ("serve", "robot", "services.robot_gateway.cli", "app", "Run the robot gateway (control loop, REST)."),
+    ("serve", "teleop", "services.teleop_gateway.cli", "app", "Run the teleop gateway (devices, feedback, VR view)."),
     ("root", "vla", "services.vla_server.cli", "ping_app", "VLA client tools."),
     ("root", "copilot", "services.copilot_server.cli", "ping_app", "Copilot client tools."),
     ("train", "copilot", "services.copilot_server.cli", "train_app", "Train an IMCopilot skill."),
@@ -67,7 +68,10 @@ _MOUNTS: list[tuple[str, str, str, str, str]] = [
     ("train", "copilot-experts", "services.copilot_server.cli", "experts_app", "Join per-object copilot runs."),
     ("eval", "copilot", "services.copilot_server.cli", "eval_app", "Evaluate IMCopilot skills."),
     ("eval", "vla", "dexmode.eval_vla", "app", "Evaluate a MoDE-VLA checkpoint on a task through the real stack."),
+    ("root", "collect", "dexmode.collect", "app", "Collect demonstrations with a task's expert as the operator."),
     ("dataset", "export", "services.common.datasets.cli", "app", "Export episodes to a LeRobotDataset v3.0."),
+    ("teleop", "calibrate", "services.teleop_gateway.calibrate_cli", "app", "Solve an operator's device calibration."),
+    ("teleop", "record", "services.teleop_gateway.calibrate_cli", "record_app", "Record a device stream to a file."),
 ]
 _PARENTS: dict[str, typer.Typer] = {"root": app, "serve": serve_app}
 
