@@ -46,13 +46,15 @@ lint: install
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy services/common services/robot_gateway
 
-# docker-compose and kubectl (Debian's packages) validate the compose file and render the Kubernetes manifests
-# offline; best effort, their tests skip without them.
-DEBIAN_TOOLS := docker-compose kubectl
+# docker-compose and kubectl (Debian's packages) validate the compose file and render the Kubernetes manifests, and
+# chromium with chromedriver runs the VR view's browser test,
+# all offline; best effort, their tests skip without them.
+DEBIAN_TOOLS := docker-compose kubectl chromium chromium-driver:chromedriver
 tools:
-	@for t in $(DEBIAN_TOOLS); do command -v $$t >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
-	  { apt-get install -y -qq $$t >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq $$t; } >/dev/null 2>&1; }; } || \
-	  echo "note: $$t unavailable; its checks are skipped"; done
+	@for t in $(DEBIAN_TOOLS); do p=$${t%%:*}; c=$${t#*:}; command -v $$c >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && \
+	  command -v apt-get >/dev/null 2>&1 && { apt-get install -y -qq $$p >/dev/null 2>&1 || \
+	  { apt-get update -qq && apt-get install -y -qq $$p; } >/dev/null 2>&1; }; } || \
+	  echo "note: $$p unavailable; its checks are skipped"; done
 
 # pytest exits 5 when it collects nothing; that is not a failure of the suite.
 test: install tools lint

@@ -83,5 +83,27 @@ services:
       timeout: 5s
       retries: 60
 
+  teleop_gateway:
+    build: { context: ., dockerfile: docker/teleop_gateway.Dockerfile }
+    image: dexmode/teleop_gateway:latest
+    command: ["dexmode", "serve", "teleop", "--port", "8090", "--grpc-port", "50081",
+              "--robot-url", "http://robot_gateway:8080", "--robot-grpc", "robot_gateway:50071"]
+    environment:
+      <<: *common-env
+      # its own device/view token, and the robot gateway's (it is its client)
+      DEXMODE_TELEOP_TOKEN: ${DEXMODE_TELEOP_TOKEN:-}
+      DEXMODE_ROBOT_TOKEN: ${DEXMODE_ROBOT_TOKEN:-}
+      # per-operator calibration files (`dexmode teleop calibrate`); empty: $DEXMODE_DATA_DIR/teleop/calibration
+      DEXMODE_TELEOP_CALIBRATION_DIR: ${DEXMODE_TELEOP_CALIBRATION_DIR:-}
+    # devices and the VR view: the host's loopback only unless DEXMODE_BIND says otherwise
+    ports: ["${DEXMODE_BIND:-127.0.0.1}:8090:8090", "${DEXMODE_BIND:-127.0.0.1}:50081:50081"]
+    depends_on:
+      robot_gateway: { condition: service_healthy }
+    healthcheck:
+      test: ["CMD", "dexmode", "health", "http", "http://127.0.0.1:8090/readyz"]
+      interval: 2s
+      timeout: 5s
+      retries: 60
+
 volumes:
   redis-data:

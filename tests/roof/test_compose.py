@@ -14,8 +14,18 @@ GPU_FILE = COMPOSE_FILE.with_name("docker-compose.gpu.yml")
 def test_compose_parses_and_orders_dependencies():
     specs = load_compose(env={})
     order = dependency_order(specs)
-    assert order[0] == "redis" and order[-1] == "robot_gateway"
+    assert order[0] == "redis" and order[-2:] == ["robot_gateway", "teleop_gateway"]
     assert set(specs["robot_gateway"].depends_on) == {"redis", "vla_server", "copilot_server"}
+    assert set(specs["teleop_gateway"].depends_on) == {"robot_gateway"}
+
+
+def test_teleop_gateway_stands_on_common_alone():
+    """Its image carries no sim and no deep-learning framework; it dials the robot gateway by service name."""
+    text = (COMPOSE_FILE.parent / "docker/teleop_gateway.Dockerfile").read_text()
+    assert "COPY sim" not in text and "torch" not in text and "requirements/teleop.lock" in text
+    cmd = load_compose(env={})["teleop_gateway"].command
+    assert cmd[cmd.index("--robot-url") + 1] == "http://robot_gateway:8080"
+    assert cmd[cmd.index("--robot-grpc") + 1] == "robot_gateway:50071"
 
 
 def test_every_service_has_a_command_and_a_healthcheck():

@@ -17,7 +17,7 @@ HADOLINT = shutil.which("hadolint") or str(Path(sys.executable).with_name("hadol
 
 def test_there_is_a_dockerfile_per_built_service() -> None:
     assert {p.name for p in DOCKERFILES} == {
-        f"{s}.Dockerfile" for s in ("vla_server", "copilot_server", "robot_gateway")
+        f"{s}.Dockerfile" for s in ("vla_server", "copilot_server", "robot_gateway", "teleop_gateway")
     }
 
 

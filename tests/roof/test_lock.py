@@ -22,6 +22,7 @@ _PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s;\\]+)\s*(?:;\s*([^\\]+?
 IMAGE_LOCKS = {
     "requirements/gateway.lock": ("gateway",),
     "requirements/copilot.lock": ("copilot",),
+    "requirements/teleop.lock": ("teleop",),
     "requirements/vla-cuda.lock": ("vla",),
 }
 """Each image's lock and the extras it was compiled for (``make lock``)."""
