@@ -140,7 +140,11 @@ class Feedback:
         hand_sources: who commanded each hand (left, right): ``vla`` | ``copilot`` | ``teleop`` | ``hold``.
         acked_seq: the newest operator ``seq`` the robot has merged.
         estop: the e-stop is engaged.
-        images: camera name -> ``[H, W, 3]`` uint8 frame (the newest low-rate frames; may be empty).
+        images: camera name -> ``[H, W, 3]`` uint8 frame: the operator's cameras (stereo head), newest first
+            rendered; empty when there are none.
+        episode_id: the running episode ("" between episodes).
+        sim_state: the simulator's full state after the tick (``mjSTATE_INTEGRATION``), float64 little-endian
+            bytes, for a virtual operator to mirror; empty for non-sim backends.
     """
 
     step: int
@@ -152,6 +156,8 @@ class Feedback:
     acked_seq: int
     estop: bool
     images: Mapping[str, np.ndarray] = field(default_factory=dict)
+    episode_id: str = ""
+    sim_state: bytes = b""
 
     def contacts(self, threshold_n: float = 0.5) -> list[bool]:
         """``[10]`` fingertip in contact (force norm above ``threshold_n``), left thumb..right pinky."""
@@ -163,7 +169,7 @@ class Feedback:
         msg = robot_pb2.RobotFeedback(
             step=self.step, timestamp=self.timestamp, state=encode_tensor(self.state), force=encode_tensor(self.force),
             tactile=encode_tensor(self.tactile), contacts=self.contacts(), hand_sources=list(self.hand_sources),
-            acked_seq=self.acked_seq, estop=self.estop,
+            acked_seq=self.acked_seq, estop=self.estop, episode_id=self.episode_id, sim_state=self.sim_state,
         )  # fmt: skip
         if with_images and self.images:
             encode_images_into(msg.images, self.images, "jpeg", FEEDBACK_JPEG_QUALITY)
@@ -174,6 +180,8 @@ class Feedback:
         """Decode; every failure is a DecodeError naming the field (``contacts`` are recomputed from ``tactile``)."""
         if len(msg.hand_sources) != len(emb.SIDES):
             raise DecodeError("hand_sources", f"expected {len(emb.SIDES)} entries, got {len(msg.hand_sources)}")
+        if len(msg.sim_state) % 8:
+            raise DecodeError("sim_state", f"expected float64 values (a multiple of 8 bytes), got {len(msg.sim_state)}")
         return cls(
             step=int(msg.step),
             timestamp=float(msg.timestamp),
@@ -184,4 +192,6 @@ class Feedback:
             acked_seq=int(msg.acked_seq),
             estop=bool(msg.estop),
             images=decode_images(msg.images, "images"),
+            episode_id=msg.episode_id,
+            sim_state=bytes(msg.sim_state),
         )

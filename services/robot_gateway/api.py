@@ -14,6 +14,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from services.common import embodiment as emb
 from services.common.errors import ConflictError, DexmodeError, NotFoundError, UnavailableError, ValidationError
 from services.common.skills import SKILL_NAMES
 from services.robot_gateway.api_models import (
@@ -22,6 +23,7 @@ from services.robot_gateway.api_models import (
     EpisodeView,
     EstopState,
     Problem,
+    RobotLimits,
     RobotStateView,
     Status,
     problems,
@@ -31,6 +33,7 @@ from services.robot_gateway.core import GatewayCore
 from services.robot_gateway.metrics import render_metrics
 
 SkillName = Literal[SKILL_NAMES]  # type: ignore[valid-type]  # the registry's names: an enum in the OpenAPI document
+CameraName = Literal[emb.CAMERAS]  # type: ignore[valid-type]
 _STATUS = {ValidationError: 422, NotFoundError: 404, ConflictError: 409, UnavailableError: 503}
 
 
@@ -58,10 +61,16 @@ class EpisodeCreate(BaseModel):
     seed: int = Field(default=0, ge=0, le=2**63 - 1)
     max_steps: int = Field(default=500, ge=1, le=10_000_000)
     policy: PolicyOptions = Field(default_factory=lambda: PolicyOptions())
+    cameras: list[CameraName] | None = Field(  # type: ignore[valid-type]
+        default=None, max_length=len(emb.CAMERAS), description="cameras to log (default: the gateway's)"
+    )
+    image_hz: float | None = Field(default=None, gt=0, description="their rate, at most the control rate")
 
     def to_spec(self) -> EpisodeSpec:
+        cameras = tuple(self.cameras) if self.cameras is not None else None
         return EpisodeSpec(task=self.task, instruction=self.instruction, mode=self.mode, seed=self.seed,
-                           max_steps=self.max_steps, **self.policy.model_dump())  # fmt: skip
+                           max_steps=self.max_steps, cameras=cameras, image_hz=self.image_hz,
+                           **self.policy.model_dump())  # fmt: skip
 
 
 class EstopBody(BaseModel):
@@ -162,6 +171,10 @@ def create_app(core: GatewayCore, token: str | None = None) -> FastAPI:
     @app.get("/v1/robot/state", response_model=RobotStateView, responses=problems(*auth))
     def robot_state() -> dict[str, Any]:
         return core.robot_state()
+
+    @app.get("/v1/robot/limits", response_model=RobotLimits, responses=problems(*auth, 503))
+    def robot_limits() -> dict[str, Any]:
+        return core.robot_limits()
 
     @app.get("/healthz", response_model=Status)
     def healthz() -> dict[str, str]:

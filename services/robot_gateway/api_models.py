@@ -65,11 +65,21 @@ class RobotStateView(BaseModel):
     control_hz: float
     episode: str | None
     connected: bool
+    scene: str | None = Field(default=None, description="the sim scene the robot serves (sim and reference drivers)")
     time: float | None = None
     qpos: list[float] | None = None
     qvel: list[float] | None = None
     force: list[float] | None = None
     tactile: list[float] | None = None
+
+
+class RobotLimits(BaseModel):
+    """The robot's joint limits, per embodiment joint (63, in ``services.common.embodiment.JOINT_NAMES`` order)."""
+
+    joints: list[str]
+    lower: list[float] = Field(description="position lower limits (rad)")
+    upper: list[float] = Field(description="position upper limits (rad)")
+    max_delta: list[float] = Field(description="the most a joint target moves in one control tick (rad)")
 
 
 class Status(BaseModel):

@@ -39,6 +39,9 @@ class EpisodeSpec:
         num_steps: Euler steps for the VLA sampler (0 = server default).
         real_time_chunking: send each request with the unexecuted tail of the current chunk and the expected
             delay, so the next chunk continues the motion instead of jumping (DESIGN §3).
+        cameras / image_hz: the cameras logged and their rate for this episode (None: the gateway's
+            ``log_cameras`` / ``image_hz``); a collection episode logs the VLA cameras at the control rate.
+            The rate must not exceed the gateway's control rate (checked when the episode is created).
     """
 
     task: str
@@ -54,9 +57,15 @@ class EpisodeSpec:
     trigger_release_ticks: int = 10
     num_steps: int = 0
     real_time_chunking: bool = False
+    cameras: tuple[str, ...] | None = None
+    image_hz: float | None = None
 
     def __post_init__(self) -> None:
         spec = task_info(self.task)
+        if self.cameras is not None:
+            object.__setattr__(self, "cameras", tuple(check_name(c, emb.CAMERAS, "camera") for c in self.cameras))
+        if self.image_hz is not None and not self.image_hz > 0:  # the control-rate bound: the core knows the rate
+            raise ValidationError("image_hz", f"must be > 0, got {self.image_hz:g}")
         if self.mode not in MODES:
             raise ValidationError("mode", f"expected one of {list(MODES)}, got {self.mode!r}")
         if not 1 <= self.max_steps <= 10_000_000:
@@ -93,10 +102,16 @@ class GatewayConfig(Settings):
         control_hz: loop rate.
         vla_target / copilot_target: gRPC targets (``dns:///host:port`` for round-robin).
         vla_deadline_s: per-request deadline.
-        image_hz / log_cameras / log_image_size: camera frames written to the episode log.
+        image_hz / log_cameras / log_image_size: camera frames written to the episode log (an episode may
+            override the cameras and the rate).
+        feedback_cameras / feedback_hz / feedback_image_size: the operator's frames (the stereo head), rendered
+            while a Teleop stream is open and sent in its feedback; ``feedback_hz`` 0 sends none.
         copilot_hz: copilot observation rate when the server does not declare one.
         copilot_stale_s: a copilot target older than this is not used (hold).
-        teleop_timeout_s: operator targets older than this are not used (hold).
+        teleop_timeout_s: operator targets older than this are not used (hold): DESIGN §12's 100 ms of silence.
+        lockstep_teleop_wait_s: in lockstep, a teleop or shared tick first waits this long (wall seconds) for an
+            operator command newer than the last one it used, then holds; so an operator answering each
+            feedback with one command drives the sim one tick per command.
         lockstep_latency_ticks: in lockstep, a fixed chunk latency (ticks) instead of the measured one.
         redis_url: episode log Redis (empty: ``REDIS_URL``, else the embedded store).
         token: when set (``DEXMODE_ROBOT_TOKEN``), REST (but the probes) and Teleop need ``Bearer <token>``.
@@ -113,16 +128,28 @@ class GatewayConfig(Settings):
     image_hz: float = float(emb.DATASET_IMAGE_HZ)
     log_cameras: Annotated[tuple[str, ...], NoDecode] = ("head_left",)
     log_image_size: int = 224
+    feedback_cameras: Annotated[tuple[str, ...], NoDecode] = ("head_left", "head_right")
+    feedback_hz: float = pydantic.Field(25.0, ge=0)
+    feedback_image_size: int = pydantic.Field(224, gt=0)
     copilot_hz: float = 20.0
     copilot_stale_s: float = 0.25
-    teleop_timeout_s: float = 0.25
+    teleop_timeout_s: float = 0.1
+    lockstep_teleop_wait_s: float = pydantic.Field(2.0, ge=0)
     lockstep_latency_ticks: int | None = None
     redis_url: str = ""
     token: Annotated[str | None, EmptyIsNone] = pydantic.Field(default=None, repr=False)
 
-    @pydantic.field_validator("log_cameras", mode="before")
+    @pydantic.field_validator("log_cameras", "feedback_cameras", mode="before")
     @classmethod
     def _comma_list(cls, value: Any) -> Any:
         if isinstance(value, str):  # DEXMODE_ROBOT_LOG_CAMERAS=head_left,wrist_right
             return tuple(x.strip() for x in value.split(",") if x.strip())
+        return value
+
+    @pydantic.field_validator("feedback_cameras")
+    @classmethod
+    def _known_cameras(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        unknown = [c for c in value if c not in emb.CAMERAS]
+        if unknown:
+            raise ValueError(f"unknown camera {unknown[0]!r}; expected some of {list(emb.CAMERAS)}")
         return value

@@ -1,7 +1,7 @@
 """The one gateway core (STYLE §7): REST routes and the gRPC servicer are thin adapters over it.
 
 It owns the backend connection, the episode lifecycle (one active episode per robot), the e-stop,
-the teleop inbox and the feedback hub.
+the one operator stream, the teleop inbox and the feedback hub.
 """
 
 from __future__ import annotations
@@ -13,7 +13,8 @@ from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
-from services.common.errors import ConflictError, NotFoundError, ValidationError
+from services.common import embodiment as emb
+from services.common.errors import ConflictError, NotFoundError, UnavailableError, ValidationError
 from services.common.tasks import task_info
 from services.common.teleop import Pedals
 from services.robot_gateway.backends.base import RobotBackend
@@ -59,6 +60,7 @@ class GatewayCore:
         self._episodes: OrderedDict[str, ControlLoop] = OrderedDict()
         self._views: dict[str, MemorySink] = {}
         self._keep = keep_episodes
+        self._operator = False
         self.started_at = time.time()
 
     def start(self) -> None:
@@ -102,6 +104,9 @@ class GatewayCore:
             if scene and task_info(spec.task).scene != scene:
                 raise ValidationError("task", f"{spec.task!r} runs in scene {task_info(spec.task).scene!r}; "
                                       f"this robot serves {scene!r}")  # fmt: skip
+            hz = self.backend.clock.control_hz
+            if spec.image_hz is not None and spec.image_hz > hz:
+                raise ValidationError("image_hz", f"must be <= the control rate {hz:g} Hz, got {spec.image_hz:g}")
             eid = time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:8]
             view = MemorySink(keep=200)
             sink: EpisodeSink = view
@@ -169,9 +174,33 @@ class GatewayCore:
                 loop.post_event("estop_reset")
         return {"estop": False}
 
+    def open_operator_stream(self) -> None:
+        """Claim the robot's one operator stream; ConflictError while another one is open."""
+        with self._lock:
+            if self._operator:
+                raise ConflictError(f"robot {self.cfg.robot_id} already has an operator stream")
+            self._operator = True
+            self.feedback.streams += 1
+        self.teleop.mark_live()
+
+    def close_operator_stream(self) -> None:
+        """The operator stream ended (closed, cancelled, or its client died): the next tick holds."""
+        self.teleop.mark_stale()
+        with self._lock:
+            self._operator = False
+            self.feedback.streams -= 1
+
     def teleop_command(self, seq: int, arm: Any, hand: Any, body: Any, pedals: Pedals | None) -> None:
         """Merge one operator command; it only moves the robot in a teleop or shared episode."""
         self.teleop.update(seq, arm, hand, body, pedals)
+
+    def robot_limits(self) -> dict[str, Any]:
+        """The backend's joint limits by embodiment joint: names, position limits and per-tick delta limit."""
+        if not self.backend.connected:
+            raise UnavailableError("the robot backend is not connected")
+        lim = self.backend.limits()
+        return {"joints": list(emb.JOINT_NAMES), "lower": lim.lower.tolist(), "upper": lim.upper.tolist(),
+                "max_delta": lim.max_delta.tolist()}  # fmt: skip
 
     def robot_state(self) -> dict[str, Any]:
         """The newest state: from the running loop, else read from the backend."""

@@ -5,7 +5,8 @@ interceptor, optional bearer auth, graceful stop) on its own asyncio loop in a b
 the gateway's main thread runs the REST app and the 50 Hz loop runs on a thread of its own. Commands from a
 stream are decoded and merged into the core's teleop inbox (thread-safe) as they arrive; the response
 stream sends one ``RobotFeedback`` per control tick (latest wins), waiting for ticks on a small thread pool
-so the event loop never blocks.
+so the event loop never blocks. A robot has one operator stream at a time: a second one is refused with
+FAILED_PRECONDITION, and when the open one ends, however it ends, the next tick holds.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ T = TypeVar("T")
 
 
 class TeleopServicer(robot_pb2_grpc.RobotGatewayServiceServicer):
-    """Operator stream in, robot feedback out; a bad command ends the stream with INVALID_ARGUMENT.
+    """Operator stream in, robot feedback out; a bad command ends the stream with INVALID_ARGUMENT, a second
+    concurrent stream is FAILED_PRECONDITION (the core's ConflictError).
 
     Args:
         core: the gateway core whose teleop inbox and feedback hub the stream uses.
@@ -54,13 +56,14 @@ class TeleopServicer(robot_pb2_grpc.RobotGatewayServiceServicer):
         version, fb = self.core.feedback.wait_newer(version, self.timeout)
         if fb is None:
             return version, None, sent_frames
-        new_frames = bool(fb.images) and fb.images is not sent_frames  # a new camera frame (10 Hz): JPEG it once
+        new_frames = bool(fb.images) and fb.images is not sent_frames  # a new camera frame: JPEG it once
         return version, fb.to_proto(with_images=new_frames), fb.images if new_frames else sent_frames
 
     async def Teleop(  # noqa: N802
         self, request_iterator: AsyncIterator[robot_pb2.TeleopCommand], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[robot_pb2.RobotFeedback]:
         loop = asyncio.get_running_loop()
+        self.core.open_operator_stream()  # ConflictError -> FAILED_PRECONDITION: one operator station per robot
         reader = asyncio.ensure_future(self._read(request_iterator))
         version, sent_frames = 0, None
         try:
@@ -73,8 +76,9 @@ class TeleopServicer(robot_pb2_grpc.RobotGatewayServiceServicer):
                 if msg is not None:
                     yield msg
             reader.result()  # a DecodeError becomes INVALID_ARGUMENT in the common error interceptor
-        finally:
+        finally:  # half-closed, refused, cancelled or the client died: hold at once, free the robot for the next
             reader.cancel()
+            self.core.close_operator_stream()
 
 
 class TeleopServer:

@@ -1,10 +1,16 @@
 """The 50 Hz control loop of one episode (DESIGN §8).
 
 One tick, on the loop thread only:
-read backend -> place arrived chunks -> (maybe) build an observation for the next chunk ->
-decide hand sources -> compose -> safety -> send -> log -> pace.
+(lockstep teleop: wait for the operator's next command) -> read backend -> place arrived chunks ->
+(maybe) build an observation for the next chunk -> decide hand sources -> compose -> safety -> send ->
+cameras -> log -> feedback -> pace.
 Inference and copilot streams run on their own threads; nothing here waits on the network
-(except lockstep, which waits on purpose and converts the wait into ticks).
+(except lockstep, which waits on purpose: for each chunk, converting the wait into ticks, and in a teleop or
+shared episode for each operator command, so that one command drives one tick and none is lost).
+
+While an operator streams, each tick's feedback carries the stereo head frames at ``feedback_hz`` and the
+sim's full state after the tick; the episode's initial state is published once before the first tick
+(step -1), so an operator can compute its first command from it.
 """
 
 from __future__ import annotations
@@ -24,10 +30,11 @@ import numpy as np
 from services.common import embodiment as emb
 from services.common.skills import DEFAULT_AXIS, DEFAULT_SKILL
 from services.common.tasks import task_info
-from services.common.teleop import Feedback
+from services.common.teleop import Feedback, Pedals, TeleopTargets
 from services.common.types import Observation
 from services.robot_gateway import arbiter
 from services.robot_gateway.backends.base import RobotBackend, RobotState
+from services.robot_gateway.cameras import EpisodeCameras, every
 from services.robot_gateway.chunks import ChunkBuffer
 from services.robot_gateway.config import EpisodeSpec, GatewayConfig
 from services.robot_gateway.copilot_hands import CopilotHands, OpenCopilot
@@ -87,16 +94,24 @@ class ControlLoop:
         self._pedals: Any = None
         self._capture: tuple[RobotState, int, Future[Mapping[str, np.ndarray]]] | None = None
         """An observation being captured: (state, step, frames so far)."""
-        self._log_queue: deque[tuple[int, float, dict[str, np.ndarray], Future[Mapping[str, np.ndarray]] | None]]
-        self._log_queue = deque()
         self._misses = deps.backend.deadline_misses
-        self._frames: dict[str, np.ndarray] = {}
-        """The newest logged camera frames, for the operator's feedback."""
+        lockstep = clock.mode == "lockstep"
+        log_cameras = spec.cameras if spec.cameras is not None else cfg.log_cameras
+        image_hz = spec.image_hz if spec.image_hz is not None else cfg.image_hz
+        self.cameras = EpisodeCameras(
+            deps.backend, deps.sink, (log_cameras, every(clock.control_hz, image_hz), cfg.log_image_size),
+            (cfg.feedback_cameras, every(clock.control_hz, cfg.feedback_hz), cfg.feedback_image_size),
+            wait_log=self.scheduler is not None and self.scheduler.lockstep, wait_operator=lockstep,
+        )  # fmt: skip
+        self._await_teleop = lockstep and spec.mode in ("teleop", "shared")
+        self._teleop_seen = 0
+        """The inbox version of the newest operator command a tick has used (lockstep teleop)."""
+        self._operator: tuple[TeleopTargets | None, Pedals] = (None, Pedals())
+        """Lockstep teleop: the targets and pedals this tick waited for (None: it waited in vain, hold)."""
         self._last_sent = np.zeros(emb.STATE_DIM, dtype=np.float32)
         self._last_state: RobotState | None = None
         self._stop = threading.Event()
         self._posted: deque[tuple[str, dict[str, Any]]] = deque()
-        self._image_every = max(1, round(clock.control_hz / cfg.image_hz)) if cfg.image_hz > 0 else 0
         self._thread = threading.Thread(target=self._run, name=f"loop-{episode_id}", daemon=True)
 
     # --- lifecycle ------------------------------------------------------------------------------
@@ -132,6 +147,8 @@ class ControlLoop:
         try:
             self._begin()
             while not self._stop.is_set() and self.step < self.spec.max_steps:
+                if self._await_teleop:
+                    self._await_operator()
                 self._tick()
                 late = self.pacer.wait()
                 if late:
@@ -151,9 +168,12 @@ class ControlLoop:
             self.deps.backend.begin_episode(self.spec.task)
             state = self.deps.backend.reset(self.spec.seed)
             self._warm_up()
+            sim_state = self._sim_state()
         self._last_state = state
         self._last_sent = self.safety.hold(state.qpos)
         self.emit("start", spec=self.spec.to_dict(), backend=self.deps.backend.info(), dt=self.dt)
+        self._teleop_seen = self.deps.teleop.version  # commands before the initial state answer no feedback of ours
+        self._publish(-1, state, ("hold", "hold"), sim_state)
         if self.scheduler is not None:
             self.scheduler.start()
         elif self.spec.needs_vla:
@@ -165,15 +185,34 @@ class ControlLoop:
         """Render once before the first tick: a renderer's first frame (GL context, buffers) is slow."""
         if self.scheduler is not None:
             self.deps.backend.render(emb.VLA_CAMERAS, emb.IMAGE_HEIGHT, emb.IMAGE_WIDTH)
-        if self._image_every:
-            self.deps.backend.render(self.cfg.log_cameras, self.cfg.log_image_size, self.cfg.log_image_size)
+        self.cameras.warm_up(self._watched)
+
+    @property
+    def _watched(self) -> bool:
+        """An operator streams: only then are its frames rendered and the privileged state read."""
+        return self.deps.feedback is not None and self.deps.feedback.watched
+
+    def _sim_state(self) -> bytes:
+        return self.deps.backend.privileged_state() if self._watched else b""
+
+    def _await_operator(self) -> None:
+        """Lockstep teleop: before the tick, wait (wall time) for a command newer than the last one a tick used,
+        up to ``lockstep_teleop_wait_s``; the tick runs on that command's targets, or holds when none came or the
+        operator's stream is gone (at once then)."""
+        inbox = self.deps.teleop
+        t_end = time.monotonic() + self.cfg.lockstep_teleop_wait_s
+        while True:  # short waits: a stop ends the wait at once
+            version, targets, pedals = inbox.wait_newer(self._teleop_seen, min(t_end - time.monotonic(), 0.05))
+            if targets is not None or inbox.link_down or self._stop.is_set() or time.monotonic() >= t_end:
+                break
+        self._teleop_seen, self._operator = version, (targets, pedals)
 
     def _end(self) -> None:
         while self._posted:
             kind, fields = self._posted.popleft()
             self.emit(kind, **fields)
         try:
-            self._flush_images(wait=True)  # the frames of the last ticks are still being rendered
+            self.cameras.flush(wait_log=True)  # the frames of the last ticks are still being rendered
         except Exception as exc:
             log.warning("episode %s: last camera frames lost: %s", self.id, exc)
         self.hands.release_all()
@@ -236,12 +275,13 @@ class ControlLoop:
                 self._misses = misses
                 if self.stats.should_log("deadline_miss"):
                     self.emit("deadline_miss", total=misses)
-            if self._image_every and step % self._image_every == 0:
-                self._log_images(state, step, images)
-            elif self._log_queue:
-                self._flush_images()
+            sim_state = self._sim_state()
+            self.cameras.tick(step, state.time, images, self._watched)
+        if "copilot" in composed.hand_sources:  # the trigger label: c = 1 whoever engaged it, pedal or VLA
+            trigger = 1.0
         self._last_sent, self._last_state = sent, state
         self._log_tick(state, sent, vla, composed, trigger, flag)
+        self._publish(step, state, composed.hand_sources, sim_state)
         self.stats.tick(composed.hand_sources, self.hands.engaged, time.perf_counter() - t0, time.thread_time() - c0)
         self.step += 1
 
@@ -290,7 +330,12 @@ class ControlLoop:
         self._trig_on = self._trigger.update(raw)
         # the trigger as the arbiter used it: c clipped to [0, 1], or the latched decision without a chunk
         trigger = min(max(raw, 0.0), 1.0) if raw is not None else float(self._trig_on)
-        teleop, pedals = (None, None) if mode == "autonomous" else self.deps.teleop.fresh(self.cfg.teleop_timeout_s)
+        teleop: TeleopTargets | None = None
+        pedals: Pedals | None = None
+        if self._await_teleop:  # lockstep: the command this tick waited for, whatever its wall-clock age
+            teleop, pedals = self._operator
+        elif mode != "autonomous":
+            teleop, pedals = self.deps.teleop.fresh(self.cfg.teleop_timeout_s)
         if pedals is not None and pedals != self._pedals:
             self._pedals = pedals
             self.emit("pedal", left=pedals.left, right=pedals.right, skill=pedals.skill, axis=pedals.axis)
@@ -299,27 +344,6 @@ class ControlLoop:
         skill, axis = self.spec.skill or DEFAULT_SKILL, self.spec.axis or DEFAULT_AXIS
         targets = self.hands.update(engaged, pedals, skill, axis, trigger, state, self._last_sent, step)
         return arbiter.compose(mode, self._last_sent, vla, teleop, targets), trigger
-
-    def _log_images(self, state: RobotState, step: int, have: dict[str, np.ndarray]) -> None:
-        """Queue this tick's log cameras: frames already rendered this tick are reused, the rest rendered off
-        the loop thread and handed to the sink, in step order, when ready (at once in lockstep)."""
-        size = self.cfg.log_image_size
-        reuse = {c: have[c] for c in self.cfg.log_cameras if c in have and have[c].shape[0] == size}
-        missing = [c for c in self.cfg.log_cameras if c not in reuse]
-        pending = self.deps.backend.render_async(missing, size, size) if missing else None
-        self._log_queue.append((step, state.time, reuse, pending))
-        self._flush_images(wait=self.scheduler is not None and self.scheduler.lockstep)
-
-    def _flush_images(self, wait: bool = False) -> None:
-        """Hand finished log frames to the sink, oldest first; ``wait`` blocks for every pending one."""
-        q = self._log_queue
-        while q and (wait or q[0][3] is None or q[0][3].done()):
-            step, t, frames, pending = q.popleft()
-            if pending is not None:
-                frames = {**frames, **pending.result()}
-            for cam in self.cfg.log_cameras:
-                self.deps.sink.image(step, cam, frames[cam], t)
-            self._frames = dict(frames)
 
     def _record(self, state: RobotState, sent: np.ndarray, vla: np.ndarray | None, composed: arbiter.Composed,
                 trigger: float, flag: str) -> TickRecord:  # fmt: skip
@@ -334,10 +358,14 @@ class ControlLoop:
     def _log_tick(self, state: RobotState, sent: np.ndarray, vla: np.ndarray | None, composed: arbiter.Composed,
                   trigger: float, flag: str) -> None:  # fmt: skip
         self.deps.sink.frame(self._record(state, sent, vla, composed, trigger, flag))
+
+    def _publish(self, step: int, state: RobotState, hand_sources: tuple[str, str], sim_state: bytes) -> None:
+        """One feedback to the operator: the tick's reading, who commanded the hands, the newest operator frames,
+        the sim's state after the tick (step -1: the initial state)."""
         if self.deps.feedback is not None:
             self.deps.feedback.publish(Feedback(
-                self.step, state.time, state.qpos, state.force, state.tactile, composed.hand_sources,
-                self.deps.teleop.seq, self.deps.estop.is_set(), self._frames,
+                step, state.time, state.qpos, state.force, state.tactile, hand_sources, self.deps.teleop.seq,
+                self.deps.estop.is_set(), self.cameras.operator_frames, self.id, sim_state,
             ))  # fmt: skip
 
     def snapshot(self) -> dict[str, Any]:

@@ -27,7 +27,8 @@ class TickRecord:
         vla_action: ``[64]`` this tick's VLA action (NaN when there was none).
         hand_sources: (left, right), each ``vla|copilot|teleop|hold``.
         arm_source: who commanded arms and body.
-        trigger: ``c`` as the arbiter used it, in [0, 1] (without a chunk: the latched decision, 0 or 1).
+        trigger: the trigger label: 1 on every tick a copilot commands a hand (engaged by the VLA's trigger or a
+            pedal), else ``c`` as the arbiter used it, in [0, 1] (without a chunk: the latched decision, 0 or 1).
         safety: ``held|clipped|ok``.
     """
 

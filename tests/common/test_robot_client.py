@@ -93,8 +93,29 @@ def test_teleop_stream_drives_the_robot(gateway: RobotGatewayClient) -> None:
     assert np.allclose(last.state[emb.ARM], arm, atol=1e-5)  # the delta-limited ramp reached the target
     assert last.acked_seq > 0 and len(last.contacts()) == 10 and not last.estop
     assert last.hand_sources == ("hold", "hold")  # pedal pressed but no copilot server: the hand holds
-    frames = [fb.images["head_left"] for fb in seen if "head_left" in fb.images]
-    assert frames and frames[0].shape == (224, 224, 3) and len(frames) < len(seen) / 2  # low-rate frames
+    stereo = [fb for fb in seen if fb.images]  # the stereo head frames, sent when new
+    assert stereo and all(sorted(fb.images) == ["head_left", "head_right"] for fb in stereo)
+    assert stereo[0].images["head_left"].shape == (224, 224, 3)
+    assert len(stereo) / (seen[-1].timestamp - seen[0].timestamp) >= 15.0
+    assert last.episode_id == eid and last.sim_state == b""  # the null robot is no sim
+
+
+def test_limits_and_one_operator_stream_per_robot(gateway: RobotGatewayClient) -> None:
+    limits = gateway.limits()
+    assert limits["joints"] == list(emb.JOINT_NAMES) and len(limits["lower"]) == len(limits["upper"]) == 63
+    assert gateway.robot_state()["backend"] == "null"
+    eid = gateway.create_episode({"task": "idle", "mode": "teleop", "max_steps": 100_000})["id"]
+    with gateway.teleop(timeout=30) as first:
+        first.send(TeleopCommand(seq=1))
+        first.recv(timeout=5)  # the stream is open on the gateway
+        with gateway.teleop(timeout=10) as second:
+            err = second.wait(timeout=10)
+        assert isinstance(err, ConflictError) and str(err) == (
+            "teleop refused: robot robot0 already has an operator stream"
+        )
+        first.send(TeleopCommand(seq=2))
+        wait_until(lambda: first.recv(timeout=1).acked_seq == 2, timeout=5)  # the first goes on
+    gateway.stop_episode(eid)
 
 
 def test_refused_teleop_command_ends_the_stream_with_a_validation_error(gateway: RobotGatewayClient) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -63,6 +65,15 @@ def test_feedback_round_trip_with_and_without_frames() -> None:
     assert back.images["head_left"].shape == frame.shape
     assert np.abs(back.images["head_left"].astype(int) - 128).max() <= 2  # JPEG of a flat frame
     assert not fb.to_proto(with_images=False).images
+    assert (back.episode_id, back.sim_state) == ("", b"")  # no episode, not a sim
+
+
+def test_feedback_carries_the_episode_and_the_privileged_sim_state() -> None:
+    state = np.array([0.5, -1.25, 3.0], "<f8")
+    fb = dataclasses.replace(_feedback(), step=-1, episode_id="ep-1", sim_state=state.tobytes())
+    back = Feedback.from_proto(robot_pb2.RobotFeedback.FromString(fb.to_proto().SerializeToString()))
+    assert (back.step, back.episode_id) == (-1, "ep-1")  # step -1: the episode's initial state
+    assert np.array_equal(np.frombuffer(back.sim_state, "<f8"), state)
 
 
 @pytest.mark.parametrize(
@@ -97,4 +108,8 @@ def test_bad_values_are_one_line_validation_errors() -> None:
     bad = _feedback().to_proto()
     bad.state.data = bad.state.data[:-4]
     with pytest.raises(DecodeError, match="state"):
+        Feedback.from_proto(bad)
+    bad = _feedback().to_proto()
+    bad.sim_state = b"\0" * 12
+    with pytest.raises(DecodeError, match=r"^sim_state: expected float64 values \(a multiple of 8 bytes\), got 12$"):
         Feedback.from_proto(bad)

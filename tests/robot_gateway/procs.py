@@ -109,3 +109,23 @@ def null_gateway(port: int, grpc_port: int, redis_url: str, log_dir: Path, token
     cmd = [*DEXMODE, "serve", "robot", "--backend", "null", "--port", str(port), "--grpc-port", str(grpc_port),
            "--host", "127.0.0.1", "--vla-target", "", "--copilot-target", "", "--redis-url", redis_url]  # fmt: skip
     return Proc("gateway", cmd, log_dir, {"DEXMODE_ROBOT_TOKEN": token} if token else None)
+
+
+_OPERATOR = """
+import sys, time
+import numpy as np
+from services.common.clients.robot import RobotGatewayClient
+from services.common.teleop import TeleopCommand, TeleopTargets
+target, arm, hand = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
+targets = TeleopTargets(arm=np.full(14, arm, np.float32), hand=np.full(44, hand, np.float32))
+with RobotGatewayClient(grpc_target=target, token="") as client, client.teleop() as stream:
+    for seq in range(1, 10**9):
+        stream.send(TeleopCommand(seq=seq, targets=targets))
+        time.sleep(0.01)
+"""
+
+
+def teleop_operator(grpc_target: str, arm: float, hand: float, log_dir: Path) -> Proc:
+    """An operator station in its own process: one Teleop stream to ``grpc_target`` sending every arm joint
+    target ``arm`` and every hand joint target ``hand`` (rad) each 10 ms, until it is killed."""
+    return Proc("operator", [sys.executable, "-c", _OPERATOR, grpc_target, str(arm), str(hand)], log_dir)

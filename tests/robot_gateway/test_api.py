@@ -5,9 +5,10 @@ from __future__ import annotations
 import pytest
 from fastapi.testclient import TestClient
 
+from services.common import embodiment as emb
 from services.robot_gateway.api import create_app
 from services.robot_gateway.backends import make_backend
-from services.robot_gateway.config import GatewayConfig
+from services.robot_gateway.config import EpisodeSpec, GatewayConfig
 from services.robot_gateway.core import GatewayCore
 
 from .conftest import ScriptedPolicy, wait_until
@@ -65,6 +66,9 @@ def test_estop_refuses_new_episodes_until_reset(client: TestClient) -> None:
         ({"task": "tabletop_pick", "policy": {"axis": "q"}}, 422, "axis"),
         ({"instruction": "no task"}, 422, "task"),
         ({"task": "tabletop_pick", "instruction": ""}, 422, "instruction"),
+        ({"task": "tabletop_pick", "cameras": ["head_center"]}, 422, "cameras"),
+        ({"task": "tabletop_pick", "image_hz": 0}, 422, "image_hz"),
+        ({"task": "tabletop_pick", "image_hz": 51}, 422, "image_hz: must be <= the control rate 50 Hz"),
         ([1, 2, 3], 422, "body"),
     ],
 )
@@ -75,6 +79,47 @@ def test_bad_input_is_4xx_with_a_clear_body(client: TestClient, body, status: in
     assert r.status_code == status, r.text
     problem = r.json()
     assert problem["status"] == status and needle in problem["detail"]
+
+
+def test_robot_limits_and_state_name_the_joints_and_the_scene(client: TestClient) -> None:
+    limits = client.get("/v1/robot/limits").json()
+    assert limits["joints"] == list(emb.JOINT_NAMES)
+    assert all(len(limits[k]) == emb.STATE_DIM for k in ("lower", "upper", "max_delta"))
+    assert all(lo <= hi for lo, hi in zip(limits["lower"], limits["upper"], strict=True))
+    assert limits["max_delta"] == [pytest.approx(0.05)] * emb.STATE_DIM
+    assert client.get("/v1/robot/state").json()["scene"] is None  # the null robot serves no scene
+    core = GatewayCore(GatewayConfig(backend="mujoco"), make_backend("mujoco", clock="lockstep"))
+    core.start()
+    try:
+        with TestClient(create_app(core)) as c:
+            assert c.get("/v1/robot/state").json()["scene"] == "tabletop"
+    finally:
+        core.shutdown()
+
+
+def test_a_collection_episode_logs_every_vla_camera_on_every_tick(redis_url: str) -> None:
+    from services.common.episode_log.reader import EpisodeReader
+    from services.robot_gateway.eplog import RedisSink
+
+    def sink(eid: str, spec: EpisodeSpec) -> RedisSink:
+        return RedisSink(redis_url, eid, spec)
+
+    core = GatewayCore(GatewayConfig(backend="null"), make_backend("null", clock="realtime"), sink)
+    core.start()
+    try:
+        with TestClient(create_app(core)) as c:
+            cameras = ["head_left", "wrist_left", "wrist_right"]
+            r = c.post("/v1/episodes", json={"task": "idle", "mode": "teleop", "max_steps": 40, "cameras": cameras,
+                                             "image_hz": 50})  # fmt: skip
+            assert r.status_code == 201, r.text
+            eid = r.json()["id"]
+            assert r.json()["spec"]["cameras"] == cameras and r.json()["spec"]["image_hz"] == 50
+            wait_until(lambda: c.get(f"/v1/episodes/{eid}").json()["status"] == "completed", timeout=30)
+    finally:
+        core.shutdown()
+    with EpisodeReader(redis_url) as reader:
+        summary = reader.summary(eid)  # what `dexmode episodes show ID --json` prints
+    assert summary.ticks == 40 and dict(summary.cameras) == dict.fromkeys(cameras, 40)
 
 
 def test_malformed_json_unknown_ids_and_routes(client: TestClient) -> None:

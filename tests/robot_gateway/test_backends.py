@@ -12,6 +12,7 @@ from services.common.errors import UnavailableError
 from services.common.names import UnknownNameError
 from services.robot_gateway.backends import backend_names, backend_options, make_backend
 from services.robot_gateway.backends.hardware import HardwareBackend
+from services.robot_gateway.backends.mujoco import restore_state
 
 CONTRACT_FLAGS = {
     "null": {"clock": "lockstep"},
@@ -40,6 +41,7 @@ def test_backend_contract(name: str) -> None:
         frames = b.render(["head_left", "wrist_right"], 32, 48)
         assert {k: v.shape for k, v in frames.items()} == {"head_left": (32, 48, 3), "wrist_right": (32, 48, 3)}
         assert b.info()["backend"] == name
+        assert isinstance(b.privileged_state(), bytes)  # the sim's full state; b"" for a robot
     assert not b.connected
 
 
@@ -55,10 +57,36 @@ def test_mujoco_is_deterministic_under_a_seed_and_advances_one_control_period() 
     assert np.array_equal(runs[0].qpos, runs[1].qpos)
 
 
+def test_a_virtual_operator_mirrors_the_privileged_state_into_its_own_model() -> None:
+    import mujoco
+
+    from sim.scenes import get_scene
+
+    with make_backend("mujoco", clock="lockstep") as b:
+        st = b.reset(seed=4)
+        for _ in range(10):
+            b.send_command(st.qpos + 0.03)
+        blob = b.privileged_state()
+        model = mujoco.MjModel.from_xml_string(get_scene("tabletop").xml())  # the operator's own copy of the scene
+        mirror = mujoco.MjData(model)
+        restore_state(model, mirror, blob)
+        live = b.sim.data
+        mujoco.mj_forward(b.sim.model, live)  # the live data's positions and sensors are of the last step's start
+        for name in ("qpos", "qvel", "ctrl", "xpos", "sensordata"):
+            assert np.array_equal(getattr(mirror, name), getattr(live, name)), name
+        assert mirror.time == live.time
+        mujoco.mj_step(model, mirror, b.substeps)  # the mirror steps on exactly as the robot does
+        mujoco.mj_step(b.sim.model, live, b.substeps)
+        assert np.array_equal(mirror.qpos, live.qpos) and np.array_equal(mirror.qvel, live.qvel)
+        with pytest.raises(ValueError, match="not the same scene"):
+            restore_state(model, mirror, blob[:-8])
+
+
 def test_hardware_tracks_targets_through_the_driver_in_wall_time() -> None:
     b = HardwareBackend(spawn="mujoco")
     with b:
         assert b.clock.mode == "wall" and b.hello["robot"] == "reference:mujoco"
+        assert b.info()["scene"] == "tabletop"  # the driver says which scene it serves
         st = b.reset(seed=0)
         target = st.qpos.copy()
         target[emb.joint_index("left_elbow")] -= 0.2

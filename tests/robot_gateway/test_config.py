@@ -57,3 +57,21 @@ def test_episode_takes_the_task_defaults_and_validates() -> None:
         EpisodeSpec("tabletop_pick", "  ")
     with pytest.raises(ValidationError, match="did you mean"):
         task_info("tabletop_pik")
+
+
+def test_operator_frames_teleop_timing_and_episode_cameras(monkeypatch) -> None:
+    cfg = GatewayConfig()
+    assert (cfg.teleop_timeout_s, cfg.lockstep_teleop_wait_s) == (0.1, 2.0)  # DESIGN §12: hold after 100 ms
+    assert (cfg.feedback_cameras, cfg.feedback_hz, cfg.feedback_image_size) == (("head_left", "head_right"), 25.0, 224)
+    monkeypatch.setenv("DEXMODE_ROBOT_FEEDBACK_CAMERAS", "head_left, wrist_left")
+    assert GatewayConfig.load().feedback_cameras == ("head_left", "wrist_left")
+    monkeypatch.setenv("DEXMODE_ROBOT_FEEDBACK_CAMERAS", "head_middle")
+    with pytest.raises(ValidationError, match="DEXMODE_ROBOT_FEEDBACK_CAMERAS"):
+        GatewayConfig.load()
+    ep = EpisodeSpec("idle", mode="teleop", cameras=["head_left", "wrist_right"], image_hz=50.0)  # type: ignore[arg-type]
+    assert ep.cameras == ("head_left", "wrist_right") and ep.to_dict()["image_hz"] == 50.0
+    assert EpisodeSpec("idle", mode="teleop").cameras is None  # the gateway's log cameras
+    with pytest.raises(ValidationError, match="did you mean 'wrist_left'"):
+        EpisodeSpec("idle", mode="teleop", cameras=("wrist_lft",))
+    with pytest.raises(ValidationError, match="image_hz"):
+        EpisodeSpec("idle", mode="teleop", image_hz=0.0)

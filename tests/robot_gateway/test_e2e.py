@@ -8,6 +8,7 @@ from Redis.
 
 from __future__ import annotations
 
+import threading
 import time
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from services.common.clients.robot import RobotGatewayClient
 from services.common.episode_log.reader import EpisodeReader
 from services.common.errors import ConflictError, ValidationError
 from services.common.net import free_port
+from services.common.teleop import Pedals, TeleopCommand
 
 from . import procs
 from .conftest import wait_until
@@ -197,6 +199,32 @@ def test_trigger_engages_copilot_for_the_configured_hand(system: System) -> None
     rh = np.stack([got[f.step][emb.RIGHT_HAND] for f in after])
     assert np.array_equal(rh, np.stack([f.action[emb.RIGHT_HAND] for f in after]))  # copilot targets reached the robot
     assert (rh[-1] >= rh[0] - 1e-6).all() and (rh[-1] > rh[0] + 0.1).any()  # Δθ = +0.5: the copilot closes the hand
+
+
+def test_a_pedal_hands_the_hand_to_the_copilot_and_the_log_labels_it_c_1(system: System) -> None:
+    if not system.copilot_ok:
+        pytest.skip("copilot server did not start")
+    eid = system.episode(task="tabletop_pick", mode="teleop")
+    stop = threading.Event()
+    with system.client.teleop(timeout=120) as stream:
+
+        def operator() -> None:  # the right pedal pressed from the 10th command on
+            for seq in range(1, 10**9):
+                stream.send(TeleopCommand(seq=seq, pedals=Pedals(right=seq >= 10, skill=system.skill)))
+                if stop.wait(0.01):
+                    return
+
+        sender = threading.Thread(target=operator, daemon=True)
+        sender.start()
+        wait_until(lambda: system.client.get_episode(eid)["metrics"]["copilot_ticks"] > 40, timeout=40)
+        stop.set()
+        sender.join(5)
+    system.stop_episode(eid)
+    frames, events = read(system, eid)
+    assert next(e for e in events if e.kind == "copilot_engage").payload["by"] == "pedal"
+    engaged = [f for f in frames if "copilot" in f.hand_source]
+    assert len(engaged) > 20 and all(f.trigger == 1.0 and f.action[emb.TRIGGER] == 1.0 for f in engaged)
+    assert all(f.trigger == 0.0 for f in frames if "copilot" not in f.hand_source)  # no VLA in teleop
 
 
 def test_kill9_copilot_while_engaged_holds_the_hand_and_resumes(system: System) -> None:

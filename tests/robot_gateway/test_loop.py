@@ -2,24 +2,29 @@
 
 from __future__ import annotations
 
+import threading
+import time
+
 import numpy as np
 
 from services.common import embodiment as emb
+from services.common.teleop import Feedback, Pedals
 from services.common.types import ActionChunk, Observation
 from services.robot_gateway.backends import make_backend
 from services.robot_gateway.config import EpisodeSpec, GatewayConfig
 from services.robot_gateway.loop import ControlLoop, LoopDeps
 from services.robot_gateway.sinks import MemorySink
+from services.robot_gateway.teleop import FeedbackHub
 
 from .conftest import ScriptedCopilot, ScriptedPolicy, wait_until
 
 
-def run_loop(spec: EpisodeSpec, policy=None, copilot=None, clock="realtime", latency_ticks=None, start=True):
+def run_loop(spec: EpisodeSpec, policy=None, copilot=None, clock="realtime", latency_ticks=None, start=True, **cfg_kw):
     backend = make_backend("null", clock=clock)
     backend.connect()
     backend.record = True
     sink = MemorySink(keep=100_000)
-    cfg = GatewayConfig(backend="null", lockstep_latency_ticks=latency_ticks, copilot_stale_s=0.15)
+    cfg = GatewayConfig(backend="null", lockstep_latency_ticks=latency_ticks, copilot_stale_s=0.15, **cfg_kw)
     deps = LoopDeps(backend, sink, policy, copilot.open if copilot else None)
     loop = ControlLoop("t", spec, cfg, deps)
     if start:
@@ -102,6 +107,38 @@ def test_trigger_engages_copilot_for_the_configured_hand_and_copilot_outage_hold
     loop.stop()
     assert loop.join(5)
     assert kinds(sink)[-2:] == ["copilot_release", "stop"]
+
+
+def test_a_pedal_engaged_copilot_is_logged_as_trigger_one() -> None:
+    loop, _, sink = run_loop(spec(mode="teleop", max_steps=100_000), copilot=ScriptedCopilot())
+    stop = threading.Event()
+
+    def operator() -> None:  # the right pedal pressed from the 20th command on
+        for seq in range(1, 100_000):
+            if stop.wait(0.01):
+                return
+            loop.deps.teleop.update(seq, None, None, None, Pedals(right=seq >= 20))
+
+    sender = threading.Thread(target=operator, daemon=True)
+    sender.start()
+    wait_until(lambda: sum(f.hand_sources[1] == "copilot" for f in list(sink.frames)) > 20, timeout=10)
+    stop.set()
+    sender.join(5)
+    loop.stop()
+    assert loop.join(5)
+    frames = list(sink.frames)
+    engaged = [f for f in frames if "copilot" in f.hand_sources]
+    assert engaged and all(f.trigger == 1.0 and f.command[emb.TRIGGER] == 1.0 for f in engaged)
+    assert all(f.trigger == 0.0 for f in frames if "copilot" not in f.hand_sources)  # no VLA in teleop: c = 0
+
+
+def test_lockstep_teleop_without_an_operator_holds_each_tick_after_the_wait() -> None:
+    t0 = time.monotonic()
+    loop, backend, sink = run_loop(spec(mode="teleop", max_steps=8), clock="lockstep", lockstep_teleop_wait_s=0.05)
+    assert loop.join(10) and loop.status == "completed"
+    assert time.monotonic() - t0 >= 8 * 0.05  # each tick waited for a command that never came...
+    assert all(f.arm_source == "hold" and f.hand_sources == ("hold", "hold") for f in sink.frames)  # ...and held
+    assert all(np.array_equal(b, backend.received[0]) for b in backend.received)
 
 
 def test_estop_holds_until_reset(policy: ScriptedPolicy) -> None:
@@ -254,3 +291,43 @@ def test_sim_cameras_render_off_the_loop_thread_from_the_capture_ticks_state() -
         assert [c["obs_step"] for c in chunks] == [o.step for o in seen][: len(chunks)]
     finally:
         backend.disconnect()
+
+
+def test_while_an_operator_watches_the_sim_sends_stereo_frames_at_feedback_hz_and_its_state() -> None:
+    backend = make_backend("mujoco", clock="realtime")
+    backend.connect()
+    hub = FeedbackHub()
+    hub.streams = 1  # an operator stream is open
+    seen: list[Feedback] = []
+
+    def operator() -> None:
+        version = 0
+        while loop.active or not seen:
+            version, fb = hub.wait_newer(version, 0.5)
+            if fb is not None and (not seen or fb.step != seen[-1].step):
+                seen.append(fb)
+                if fb.step >= 99:
+                    hub.streams = 0  # the operator leaves: no more frames, no privileged state
+
+    try:
+        cfg = GatewayConfig(backend="mujoco", image_hz=0)
+        loop = ControlLoop(
+            "op", spec("idle", mode="teleop", max_steps=150), cfg, LoopDeps(backend, MemorySink(), feedback=hub)
+        )
+        reader = threading.Thread(target=operator, daemon=True)
+        reader.start()
+        loop.start()
+        assert loop.join(60) and loop.status == "completed"
+        reader.join(5)
+    finally:
+        backend.disconnect()
+    left_at = next(fb.step for fb in seen if fb.step >= 99)
+    watched = [fb for fb in seen if fb.step <= left_at]
+    frames = {id(fb.images): fb for fb in watched if fb.images}
+    assert all(f.images["head_left"].shape == (224, 224, 3) and sorted(f.images) == ["head_left", "head_right"]
+               for f in frames.values())  # fmt: skip
+    rate = len(frames) / (watched[-1].timestamp - watched[0].timestamp)
+    assert rate >= 15.0, rate  # new stereo frames per robot second
+    assert all(fb.sim_state for fb in watched)
+    alone = [fb for fb in seen if fb.step > left_at + 2]
+    assert alone and all(not fb.images and fb.sim_state == b"" for fb in alone)

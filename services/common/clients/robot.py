@@ -10,7 +10,8 @@
 
 REST uses only the standard library (``urllib``). Failures become domain errors with one-line messages: 404 ->
 NotFoundError, 409 -> ConflictError, 422 -> ValidationError, 503 or an unreachable gateway -> UnavailableError;
-on the stream INVALID_ARGUMENT -> ValidationError and UNAVAILABLE / DEADLINE_EXCEEDED -> UnavailableError.
+on the stream INVALID_ARGUMENT -> ValidationError, FAILED_PRECONDITION (the robot already has an operator
+stream) -> ConflictError and UNAVAILABLE / DEADLINE_EXCEEDED -> UnavailableError.
 """
 
 from __future__ import annotations
@@ -126,8 +127,13 @@ class RobotGatewayClient:
         return self.request("POST", "/v1/estop/reset")
 
     def robot_state(self) -> dict[str, Any]:
-        """``GET /v1/robot/state``: the newest robot state, the e-stop and the active episode."""
+        """``GET /v1/robot/state``: the newest robot state, the e-stop, the active episode and the backend's facts
+        (``backend``, ``clock``, ``control_hz``, ``scene`` when it serves one)."""
         return self.request("GET", "/v1/robot/state")
+
+    def limits(self) -> dict[str, list[Any]]:
+        """``GET /v1/robot/limits``: ``{joints [63] names, lower, upper (rad), max_delta (rad per tick)}``."""
+        return dict(self.request("GET", "/v1/robot/limits"))
 
     def ready(self) -> bool:
         """``GET /readyz`` answers 200 (the backend is connected)."""

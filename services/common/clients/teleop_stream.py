@@ -16,7 +16,7 @@ from types import TracebackType
 
 import grpc
 
-from services.common.errors import DexmodeError, UnavailableError, ValidationError
+from services.common.errors import ConflictError, DexmodeError, UnavailableError, ValidationError
 from services.common.proto_gen.dexmode.v1 import robot_pb2, robot_pb2_grpc
 from services.common.teleop import Feedback, TeleopCommand
 
@@ -29,6 +29,8 @@ def stream_error(err: grpc.RpcError) -> DexmodeError:
     details = err.details() if hasattr(err, "details") else str(err)
     if code == grpc.StatusCode.INVALID_ARGUMENT:
         return ValidationError("teleop", details or "invalid argument")
+    if code == grpc.StatusCode.FAILED_PRECONDITION:  # another operator stream holds the robot
+        return ConflictError(f"teleop refused: {details}")
     if code in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.CANCELLED):
         return UnavailableError(f"teleop {code.name}: {details}")
     return DexmodeError(f"teleop {code.name if code else 'UNKNOWN'}: {details}")
@@ -113,6 +115,12 @@ class TeleopStream:
         """The newest feedback received (None before the first)."""
         with self._cond:
             return self._latest
+
+    @property
+    def alive(self) -> bool:
+        """The stream has not ended (feedback may still come; an idle robot sends none)."""
+        with self._cond:
+            return not self._ended
 
     def wait(self, timeout: float | None = None) -> DexmodeError | None:
         """Wait until the stream has ended (or ``timeout`` s); returns its error, None when it ended cleanly."""

@@ -138,6 +138,11 @@ class RobotBackend(abc.ABC):
             fut.set_exception(exc)
         return fut
 
+    def privileged_state(self) -> bytes:
+        """The simulator's full physics state now, float64 little-endian bytes, for a virtual operator to mirror
+        (``b""``: not a sim). Read only while an operator streams."""
+        return b""
+
     def begin_episode(self, task: str) -> None:  # noqa: B027 (a hook: backends without task physics ignore it)
         """Called before :meth:`reset` for an episode of ``task``; a sim backend loads the task's physics."""
 

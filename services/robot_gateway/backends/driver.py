@@ -108,7 +108,8 @@ class ReferenceDriver:
             lim = b.limits()
             return {"protocol": p.PROTOCOL_VERSION, "robot": f"reference:{b.name}", "control_hz": b.clock.control_hz,
                     "joint_names": list(emb.JOINT_NAMES), "lower": p.f32(lim.lower), "upper": p.f32(lim.upper),
-                    "max_delta": p.f32(lim.max_delta), "cameras": list(emb.CAMERAS)}  # fmt: skip
+                    "max_delta": p.f32(lim.max_delta), "cameras": list(emb.CAMERAS),
+                    "scene": str(b.info().get("scene", ""))}  # fmt: skip
         if op == "reset":
             with self._lock:
                 st = b.reset(int(req.get("seed", 0)))

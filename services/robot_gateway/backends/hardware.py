@@ -159,5 +159,9 @@ class HardwareBackend(RobotBackend):
         return self._limits
 
     def info(self) -> dict[str, object]:
-        return {**super().info(), "driver": self.hello.get("robot", ""), "address": self.address,
-                "deadline_misses": self.deadline_misses}  # fmt: skip
+        """The driver's facts; ``scene`` when the driver serves one (a reference driver over the sim)."""
+        out = {**super().info(), "driver": self.hello.get("robot", ""), "address": self.address,
+               "deadline_misses": self.deadline_misses}  # fmt: skip
+        if self.hello.get("scene"):
+            out["scene"] = self.hello["scene"]
+        return out

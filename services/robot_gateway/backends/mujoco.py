@@ -7,6 +7,9 @@ Clock modes (``ClockSpec.mode``):
         ticks after its observation (or a fixed ``lockstep_latency_ticks``), so evaluation is
         faster than real time and, with a fixed latency, deterministic.
 One ``send_command`` advances the physics by one control period (``substeps`` physics steps).
+
+:meth:`MujocoBackend.privileged_state` hands the full physics state to a virtual operator, which mirrors it into
+its own ``MjData`` of the same scene with :func:`restore_state`.
 """
 
 from __future__ import annotations
@@ -24,6 +27,29 @@ from services.robot_gateway.backends.registry import register_backend
 
 if TYPE_CHECKING:
     from sim.simulator import Simulator
+
+
+STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+"""What the privileged state holds: everything ``mj_step`` reads (time, qpos, qvel, act, warm start, ctrl,
+applied forces, mocap poses, equality flags, userdata)."""
+
+
+def capture_state(model: mujoco.MjModel, data: mujoco.MjData) -> bytes:
+    """``data``'s full state (:data:`STATE_SPEC`) as float64 little-endian bytes."""
+    state = np.empty(mujoco.mj_stateSize(model, STATE_SPEC), dtype=np.float64)
+    mujoco.mj_getState(model, data, state, STATE_SPEC)
+    return state.astype("<f8", copy=False).tobytes()
+
+
+def restore_state(model: mujoco.MjModel, data: mujoco.MjData, blob: bytes) -> None:
+    """Mirror a :func:`capture_state` blob (``Feedback.sim_state``) into ``data`` of the same scene, then
+    ``mj_forward`` so positions, contacts and sensors match; ValueError when the sizes differ (another scene)."""
+    state = np.frombuffer(blob, dtype="<f8").astype(np.float64)
+    size = mujoco.mj_stateSize(model, STATE_SPEC)
+    if state.size != size:
+        raise ValueError(f"sim state holds {state.size} values, this model's holds {size}: not the same scene")
+    mujoco.mj_setState(model, data, state, STATE_SPEC)
+    mujoco.mj_forward(model, data)
 
 
 def model_limits(model: mujoco.MjModel, max_delta: float) -> JointLimits:
@@ -158,6 +184,10 @@ class MujocoBackend(RobotBackend):
         fut: Future[Mapping[str, np.ndarray]] = self._gl.submit(sim.render, list(cameras), height, width, snap)
         self._snap_busy[k] = fut
         return fut
+
+    def privileged_state(self) -> bytes:
+        """The physics state now (:func:`capture_state`); :func:`restore_state` mirrors it."""
+        return capture_state(self.sim.model, self.sim.data)
 
     def task_metrics(self) -> dict[str, float]:
         """The episode's task metrics (``sim/tasks``) and its progress; without task physics, the scene's own:

@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from services.common.proto_gen.dexmode.v1 import tensor_pb2 as dexmode_dot_v1_dot_tensor__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16\x64\x65xmode/v1/robot.proto\x12\ndexmode.v1\x1a\x17\x64\x65xmode/v1/tensor.proto\"V\n\nPedalState\x12\x14\n\x0cleft_copilot\x18\x01 \x01(\x08\x12\x15\n\rright_copilot\x18\x02 \x01(\x08\x12\r\n\x05skill\x18\x03 \x01(\t\x12\x0c\n\x04\x61xis\x18\x04 \x01(\t\"\xd1\x01\n\rTeleopCommand\x12\x0b\n\x03seq\x18\x01 \x01(\x03\x12\x11\n\ttimestamp\x18\x02 \x01(\x01\x12\x1f\n\x03\x61rm\x18\x03 \x01(\x0b\x32\x12.dexmode.v1.Tensor\x12 \n\x04hand\x18\x04 \x01(\x0b\x32\x12.dexmode.v1.Tensor\x12 \n\x04\x62ody\x18\x05 \x01(\x0b\x32\x12.dexmode.v1.Tensor\x12&\n\x06pedals\x18\x06 \x01(\x0b\x32\x16.dexmode.v1.PedalState\x12\x13\n\x0boperator_id\x18\x07 \x01(\t\"\xde\x02\n\rRobotFeedback\x12\x0c\n\x04step\x18\x01 \x01(\x03\x12\x11\n\ttimestamp\x18\x02 \x01(\x01\x12!\n\x05state\x18\x03 \x01(\x0b\x32\x12.dexmode.v1.Tensor\x12!\n\x05\x66orce\x18\x04 \x01(\x0b\x32\x12.dexmode.v1.Tensor\x12#\n\x07tactile\x18\x05 \x01(\x0b\x32\x12.dexmode.v1.Tensor\x12\x10\n\x08\x63ontacts\x18\x06 \x03(\x08\x12\x35\n\x06images\x18\x07 \x03(\x0b\x32%.dexmode.v1.RobotFeedback.ImagesEntry\x12\x14\n\x0chand_sources\x18\x08 \x03(\t\x12\x11\n\tacked_seq\x18\t \x01(\x03\x12\r\n\x05\x65stop\x18\n \x01(\x08\x1a@\n\x0bImagesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12 \n\x05value\x18\x02 \x01(\x0b\x32\x11.dexmode.v1.Image:\x02\x38\x01\x32Y\n\x13RobotGatewayService\x12\x42\n\x06Teleop\x12\x19.dexmode.v1.TeleopCommand\x1a\x19.dexmode.v1.RobotFeedback(\x01\x30\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16\x64\x65xmode/v1/robot.proto\x12\ndexmode.v1\x1a\x17\x64\x65xmode/v1/tensor.proto\"V\n\nPedalState\x12\x14\n\x0cleft_copilot\x18\x01 \x01(\x08\x12\x15\n\rright_copilot\x18\x02 \x01(\x08\x12\r\n\x05skill\x18\x03 \x01(\t\x12\x0c\n\x04\x61xis\x18\x04 \x01(\t\"\xd1\x01\n\rTeleopCommand\x12\x0b\n\x03seq\x18\x01 \x01(\x03\x12\x11\n\ttimestamp\x18\x02 \x01(\x01\x12\x1f\n\x03\x61rm\x18\x03 \x01(\x0b\x32\x12.dexmode.v1.Tensor\x12 \n\x04hand\x18\x04 \x01(\x0b\x32\x12.dexmode.v1.Tensor\x12 \n\x04\x62ody\x18\x05 \x01(\x0b\x32\x12.dexmode.v1.Tensor\x12&\n\x06pedals\x18\x06 \x01(\x0b\x32\x16.dexmode.v1.PedalState\x12\x13\n\x0boperator_id\x18\x07 \x01(\t\"\x85\x03\n\rRobotFeedback\x12\x0c\n\x04step\x18\x01 \x01(\x03\x12\x11\n\ttimestamp\x18\x02 \x01(\x01\x12!\n\x05state\x18\x03 \x01(\x0b\x32\x12.dexmode.v1.Tensor\x12!\n\x05\x66orce\x18\x04 \x01(\x0b\x32\x12.dexmode.v1.Tensor\x12#\n\x07tactile\x18\x05 \x01(\x0b\x32\x12.dexmode.v1.Tensor\x12\x10\n\x08\x63ontacts\x18\x06 \x03(\x08\x12\x35\n\x06images\x18\x07 \x03(\x0b\x32%.dexmode.v1.RobotFeedback.ImagesEntry\x12\x14\n\x0chand_sources\x18\x08 \x03(\t\x12\x11\n\tacked_seq\x18\t \x01(\x03\x12\r\n\x05\x65stop\x18\n \x01(\x08\x12\x12\n\nepisode_id\x18\x0b \x01(\t\x12\x11\n\tsim_state\x18\x0c \x01(\x0c\x1a@\n\x0bImagesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12 \n\x05value\x18\x02 \x01(\x0b\x32\x11.dexmode.v1.Image:\x02\x38\x01\x32Y\n\x13RobotGatewayService\x12\x42\n\x06Teleop\x12\x19.dexmode.v1.TeleopCommand\x1a\x19.dexmode.v1.RobotFeedback(\x01\x30\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -39,9 +39,9 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_TELEOPCOMMAND']._serialized_start=152
   _globals['_TELEOPCOMMAND']._serialized_end=361
   _globals['_ROBOTFEEDBACK']._serialized_start=364
-  _globals['_ROBOTFEEDBACK']._serialized_end=714
-  _globals['_ROBOTFEEDBACK_IMAGESENTRY']._serialized_start=650
-  _globals['_ROBOTFEEDBACK_IMAGESENTRY']._serialized_end=714
-  _globals['_ROBOTGATEWAYSERVICE']._serialized_start=716
-  _globals['_ROBOTGATEWAYSERVICE']._serialized_end=805
+  _globals['_ROBOTFEEDBACK']._serialized_end=753
+  _globals['_ROBOTFEEDBACK_IMAGESENTRY']._serialized_start=689
+  _globals['_ROBOTFEEDBACK_IMAGESENTRY']._serialized_end=753
+  _globals['_ROBOTGATEWAYSERVICE']._serialized_start=755
+  _globals['_ROBOTGATEWAYSERVICE']._serialized_end=844
 # @@protoc_insertion_point(module_scope)

@@ -100,6 +100,8 @@ Global___TeleopCommand: _TypeAlias = TeleopCommand  # noqa: Y015
 
 @_typing.final
 class RobotFeedback(_message.Message):
+    """One per control tick; step -1 is the episode's initial state, published after its reset."""
+
     DESCRIPTOR: _descriptor.Descriptor
 
     @_typing.final
@@ -133,10 +135,16 @@ class RobotFeedback(_message.Message):
     HAND_SOURCES_FIELD_NUMBER: _builtins.int
     ACKED_SEQ_FIELD_NUMBER: _builtins.int
     ESTOP_FIELD_NUMBER: _builtins.int
+    EPISODE_ID_FIELD_NUMBER: _builtins.int
+    SIM_STATE_FIELD_NUMBER: _builtins.int
     step: _builtins.int
     timestamp: _builtins.float
     acked_seq: _builtins.int
     estop: _builtins.bool
+    episode_id: _builtins.str
+    """the running episode ("" between episodes)"""
+    sim_state: _builtins.bytes
+    """privileged: the simulator's full state after the tick, float64 little-endian"""
     @_builtins.property
     def state(self) -> _tensor_pb2.Tensor:
         """[63] measured joint positions"""
@@ -155,7 +163,7 @@ class RobotFeedback(_message.Message):
 
     @_builtins.property
     def images(self) -> _containers.MessageMap[_builtins.str, _tensor_pb2.Image]:
-        """low-rate JPEG frames"""
+        """the operator's camera frames (stereo head), JPEG, when new"""
 
     @_builtins.property
     def hand_sources(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
@@ -174,10 +182,12 @@ class RobotFeedback(_message.Message):
         hand_sources: _abc.Iterable[_builtins.str] | None = ...,
         acked_seq: _builtins.int = ...,
         estop: _builtins.bool = ...,
+        episode_id: _builtins.str = ...,
+        sim_state: _builtins.bytes = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["force", b"force", "state", b"state", "tactile", b"tactile"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["acked_seq", b"acked_seq", "contacts", b"contacts", "estop", b"estop", "force", b"force", "hand_sources", b"hand_sources", "images", b"images", "state", b"state", "step", b"step", "tactile", b"tactile", "timestamp", b"timestamp"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["acked_seq", b"acked_seq", "contacts", b"contacts", "episode_id", b"episode_id", "estop", b"estop", "force", b"force", "hand_sources", b"hand_sources", "images", b"images", "sim_state", b"sim_state", "state", b"state", "step", b"step", "tactile", b"tactile", "timestamp", b"timestamp"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

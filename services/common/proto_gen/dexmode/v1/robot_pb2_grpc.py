@@ -45,7 +45,8 @@ class RobotGatewayServiceServicer:
     """Missing associated documentation comment in .proto file."""
 
     def Teleop(self, request_iterator, context):
-        """Missing associated documentation comment in .proto file."""
+        """One operator stream per robot: a second concurrent one is refused with FAILED_PRECONDITION.
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')

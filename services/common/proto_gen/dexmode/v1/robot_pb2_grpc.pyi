@@ -32,11 +32,13 @@ class RobotGatewayServiceStub:
     @_typing.overload
     def __new__(cls, channel: _aio.Channel) -> RobotGatewayServiceAsyncStub: ...
     Teleop: _grpc.StreamStreamMultiCallable[_robot_pb2.TeleopCommand, _robot_pb2.RobotFeedback]
+    """One operator stream per robot: a second concurrent one is refused with FAILED_PRECONDITION."""
 
 @_typing.type_check_only
 class RobotGatewayServiceAsyncStub(RobotGatewayServiceStub):
     def __init__(self, channel: _aio.Channel) -> None: ...
     Teleop: _aio.StreamStreamMultiCallable[_robot_pb2.TeleopCommand, _robot_pb2.RobotFeedback]  # type: ignore[assignment]
+    """One operator stream per robot: a second concurrent one is refused with FAILED_PRECONDITION."""
 
 class RobotGatewayServiceServicer(metaclass=_abc_1.ABCMeta):
     @_abc_1.abstractmethod
@@ -44,6 +46,7 @@ class RobotGatewayServiceServicer(metaclass=_abc_1.ABCMeta):
         self,
         request_iterator: _MaybeAsyncIterator[_robot_pb2.TeleopCommand],
         context: _ServicerContext,
-    ) -> _typing.Union[_abc.Iterator[_robot_pb2.RobotFeedback], _abc.AsyncIterator[_robot_pb2.RobotFeedback]]: ...
+    ) -> _typing.Union[_abc.Iterator[_robot_pb2.RobotFeedback], _abc.AsyncIterator[_robot_pb2.RobotFeedback]]:
+        """One operator stream per robot: a second concurrent one is refused with FAILED_PRECONDITION."""
 
 def add_RobotGatewayServiceServicer_to_server(servicer: RobotGatewayServiceServicer, server: _typing.Union[_grpc.Server, _aio.Server]) -> None: ...
