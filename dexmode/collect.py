@@ -99,12 +99,17 @@ class VirtualOperator:
                 return msg
         raise UnavailableError(f"no feedback for episode {episode} step {step} within {self.timeout_s}s")
 
-    def send(self, command: Any, t: float) -> int:
-        """Send one expert command (``sim.tasks.base.ExpertCommand``) as a device reading; returns its seq."""
+    def send(self, command: Any, t: float, copilot: bool = True) -> int:
+        """Send one expert command (``sim.tasks.base.ExpertCommand``) as a device reading; returns its seq.
+
+        ``copilot`` False sends the pedals released whatever the expert presses (its own finger targets rule).
+        """
+        from services.common.teleop import Pedals
         from services.teleop_gateway.readings import reading_to_message
 
         self.seq += 1
-        reading = self.retarget.to_reading(command.targets, self.seq, t, command.pedals)
+        pedals = command.pedals if copilot else Pedals(False, False, command.pedals.skill, command.pedals.axis)
+        reading = self.retarget.to_reading(command.targets, self.seq, t, pedals)
         self._send(reading_to_message(reading))
         return self.seq
 
@@ -112,8 +117,11 @@ class VirtualOperator:
         self._connection.__exit__(None, None, None)
 
 
-def collect_episode(gateway: Any, operator: VirtualOperator, task: str, seed: int) -> Collected:
-    """One teleop episode of ``task`` from ``seed``, driven by the expert through the teleop gateway."""
+def collect_episode(gateway: Any, operator: VirtualOperator, task: str, seed: int, copilot: bool = True) -> Collected:
+    """One teleop episode of ``task`` from ``seed``, driven by the expert through the teleop gateway.
+
+    ``copilot`` False keeps the pedals released (the expert's fingers instead of IMCopilot's).
+    """
     from services.common.tasks import task_info
     from services.robot_gateway.backends.mujoco import restore_state
     from sim.tasks import make_task
@@ -135,7 +143,7 @@ def collect_episode(gateway: Any, operator: VirtualOperator, task: str, seed: in
         step = 0
         while step < info.max_steps and (done_at is None or step < done_at + settle):
             state = shadow.sim.state()
-            seq = operator.send(expert.act(state, step), float(state.time))
+            seq = operator.send(expert.act(state, step), float(state.time), copilot)
             fb = operator.feedback(eid, step=step, acked=seq)
             restore_state(model, data, fb["sim_state"])  # the scene after the tick that obeyed the command
             shadow.update()
@@ -154,7 +162,7 @@ def collect_episode(gateway: Any, operator: VirtualOperator, task: str, seed: in
 
 def run_collect(
     task: str, episodes: int, seed: int, gateway_url: str | None, teleop_url: str | None, log_dir: Path,
-    progress_bar: bool = True,
+    progress_bar: bool = True, copilot: bool = True,
 ) -> dict[str, Any]:  # fmt: skip
     """Collect ``episodes`` from ``seed`` on; start the services from the compose file unless both URLs are given."""
     from tqdm import tqdm
@@ -187,7 +195,7 @@ def run_collect(
             operator = VirtualOperator(teleop_url, (limits["lower"], limits["upper"]))
             try:
                 results = [
-                    collect_episode(gw, operator, task, s)
+                    collect_episode(gw, operator, task, s, copilot)
                     for s in tqdm(
                         range(seed, seed + episodes), desc=f"collect {task}", unit="episode", disable=not progress_bar
                     )  # fmt: skip
@@ -200,6 +208,7 @@ def run_collect(
     n = max(len(results), 1)
     return {
         "task": task,
+        "copilot": copilot,
         "episodes": [{k: v for k, v in asdict(r).items()} for r in results],
         "success_rate": round(sum(r.success for r in results) / n, 4),
         "wall_s": round(time.perf_counter() - t0, 2),
@@ -220,6 +229,7 @@ def _command() -> Any:
         seed: int = typer.Option(0, min=0, help="the first episode's seed (then seed+1, ...)"),
         gateway: str = typer.Option(None, help="a running robot gateway's REST URL (with --teleop)"),
         teleop: str = typer.Option(None, help="a running teleop gateway's URL, e.g. http://127.0.0.1:8090"),
+        copilot: bool = typer.Option(True, help="send the expert's pedal presses (IMCopilot takes the hand)"),
         as_json: bool = typer.Option(False, "--json"),
         out: Path = typer.Option(Path("out/collect"), help="where the services' logs go"),
     ) -> None:
@@ -229,7 +239,7 @@ def _command() -> Any:
 
         try:
             task_info(task)
-            report = run_collect(task, episodes, seed, gateway, teleop, out / "logs", progress_bar=not as_json)
+            report = run_collect(task, episodes, seed, gateway, teleop, out / "logs", not as_json, copilot)
         except (DexmodeError, LaunchError, OSError) as exc:
             typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
             raise typer.Exit(1) from None

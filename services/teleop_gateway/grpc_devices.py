@@ -37,6 +37,8 @@ def message_to_map(msg: teleop_pb2.DeviceMessage) -> dict[str, Any]:
             out[group] = sides
     if len(msg.head):
         out["head"] = list(msg.head)
+    if len(msg.torso):
+        out["torso"] = list(msg.torso)
     if msg.HasField("pedals"):
         p = msg.pedals
         out["pedals"] = {"left": p.left, "right": p.right, **({"skill": p.skill} if p.skill else {}),

@@ -32,7 +32,9 @@ HEAD_DIM: Final = 4
 SIDE_SIZES: Final[Mapping[str, int]] = {"arm": emb.ARM_DOF, "glove": emb.HAND_DOF}
 """The per-side groups of a reading and their lengths."""
 HELLO_FIELDS: Final = ("type", "station", "device", "operator", "feedback", "images", "privileged")
-READING_FIELDS: Final = ("type", "seq", "t", "arm", "glove", "head", "pedals")
+READING_FIELDS: Final = ("type", "seq", "t", "arm", "glove", "head", "torso", "pedals")
+TORSO_DIM: Final = len(emb.TORSO_JOINTS)
+"""The torso's ``yaw, pitch, roll`` (rad), from a waist tracker or a bridge's own mapping."""
 PEDAL_FIELDS: Final = ("left", "right", "skill", "axis")
 OPERATOR_NAME: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 """An operator name is also a file name (``<operator>.json``): letters, digits, ``_ . -``, no leading dot."""
@@ -69,6 +71,7 @@ class Reading:
         arm: side -> ``[7]`` exoskeleton joint readings, device units, the robot arm's joint order.
         glove: side -> ``[22]`` glove joint readings, device units, the robot hand's joint order.
         head: ``[4]`` headset orientation quaternion ``w, x, y, z``, or None.
+        torso: ``[3]`` torso ``yaw, pitch, roll`` targets (rad), or None (the configured pose holds).
         pedals: the pedal state, or None.
     """
 
@@ -78,6 +81,7 @@ class Reading:
     glove: Mapping[Side, np.ndarray] = field(default_factory=dict)
     head: np.ndarray | None = None
     pedals: Pedals | None = None
+    torso: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         for group, dim in SIDE_SIZES.items():
@@ -88,6 +92,8 @@ class Reading:
                     raise ValidationError(f"{group}.{side}", f"expected shape [{dim}], got {list(np.shape(value))}")
         if self.head is not None and np.shape(self.head) != (HEAD_DIM,):
             raise ValidationError("head", f"expected shape [{HEAD_DIM}], got {list(np.shape(self.head))}")
+        if self.torso is not None and np.shape(self.torso) != (TORSO_DIM,):
+            raise ValidationError("torso", f"expected shape [{TORSO_DIM}], got {list(np.shape(self.torso))}")
 
 
 # --- frames ----------------------------------------------------------------------------------------------------
@@ -156,6 +162,7 @@ def _reading(obj: Mapping[str, Any]) -> Reading:
         glove=_sides(obj["glove"], "glove") if "glove" in obj else {},
         head=None if head is None else _quaternion(head),
         pedals=None if pedals is None else _pedals(pedals),
+        torso=_numbers(obj["torso"], "torso", TORSO_DIM) if obj.get("torso") is not None else None,
     )
 
 
@@ -332,6 +339,8 @@ def reading_to_message(reading: Reading) -> dict[str, Any]:
         msg["glove"] = {side: np.asarray(v, np.float64).tolist() for side, v in reading.glove.items()}
     if reading.head is not None:
         msg["head"] = np.asarray(reading.head, np.float64).tolist()
+    if reading.torso is not None:
+        msg["torso"] = np.asarray(reading.torso, np.float64).tolist()
     if reading.pedals is not None:
         p = reading.pedals
         msg["pedals"] = {"left": p.left, "right": p.right, "skill": p.skill, "axis": p.axis}

@@ -6,7 +6,8 @@ Per reading, the groups it measures:
 - ``hand [44]``: each glove to ``u`` in [0, 1], to ``lo + u * (hi - lo)``, low-passed at ``filter_hz`` on the
   device's timestamps;
 - ``body [5]``: the head's yaw and pitch from its calibrated neutral, around the robot's neutral neck pose,
-  clipped to the neck's limits; the torso is configured, not operated.
+  clipped to the neck's limits; the torso from a ``torso`` reading (a waist tracker), else the configured pose.
+  A reading with either sends the whole group, the other part at its last value.
 
 A robot command carries a whole group, so a reading with one arm or one glove sends that side's new target and
 the other side's last one. A side no device has driven yet takes the robot's measured joints
@@ -90,6 +91,8 @@ class Retargeter:
         self._hand: dict[Side, np.ndarray | None] = dict.fromkeys(emb.SIDES)
         self._hand_t: dict[Side, float | None] = dict.fromkeys(emb.SIDES)  # None: no filter state yet
         self._driven: set[tuple[str, Side]] = set()
+        self._neck_q = self.neck_neutral.astype(np.float32)
+        self._torso_q = self.torso.astype(np.float32)
 
     def seed_from_state(self, state: Sequence[float] | np.ndarray) -> None:
         """Fill the sides no device has driven yet from the robot's measured joints ``[63]`` (clipped)."""
@@ -120,9 +123,14 @@ class Retargeter:
             clipped += n
         body = None
         if reading.head is not None:
-            neck, n = self._clip(self._neck(reading.head), self.lower[emb.NECK], self.upper[emb.NECK], emb.NECK)
-            body = np.concatenate([neck, self.torso]).astype(np.float32)
+            self._neck_q, n = self._clip(self._neck(reading.head), self.lower[emb.NECK], self.upper[emb.NECK], emb.NECK)
             clipped += n
+        if reading.torso is not None:
+            lo, hi = self.lower[emb.TORSO], self.upper[emb.TORSO]
+            self._torso_q, n = self._clip(np.asarray(reading.torso, dtype=np.float64), lo, hi, emb.TORSO)
+            clipped += n
+        if reading.head is not None or reading.torso is not None:
+            body = np.concatenate([self._neck_q, self._torso_q]).astype(np.float32)
         self.last_clamped = clipped
         self.clamped += int(clipped > 0)
         return TeleopTargets(
@@ -160,10 +168,10 @@ class Retargeter:
     def to_reading(self, targets: TeleopTargets, seq: int, t: float, pedals: Pedals | None = None) -> Reading:
         """The reading that retargets to ``targets`` (clipped): device units through the calibration.
 
-        The head says the neck targets (the torso is configured, not read); its offsets from the neutral are
-        held within half a turn of yaw and a quarter turn of pitch, all a head pose can say.
+        The head says the neck targets and the ``torso`` field the torso's; the head's offsets from the neutral
+        are held within half a turn of yaw and a quarter turn of pitch, all a head pose can say.
         """
-        arm, glove, head = {}, {}, None
+        arm, glove, head, torso = {}, {}, None, None
         if targets.arm is not None:
             q = np.asarray(targets.arm, dtype=np.float64)
             arm = {s: self.calibration.arm_to_device(s, q[_ARM_LOCAL[s]]) for s in emb.SIDES}
@@ -181,7 +189,8 @@ class Retargeter:
             quarter = math.pi / 2 - HEAD_MARGIN
             pitch = float(np.clip(cal.head_pitch + d_pitch, -quarter, quarter))
             head = head_quaternion(yaw, pitch)
-        return Reading(seq=seq, t=t, arm=arm, glove=glove, head=head, pedals=pedals)
+            torso = np.asarray(targets.body[2:], dtype=np.float64)
+        return Reading(seq=seq, t=t, arm=arm, glove=glove, head=head, pedals=pedals, torso=torso)
 
 
 def _both(last: dict[Side, np.ndarray | None]) -> np.ndarray | None:

@@ -169,7 +169,7 @@ _targets = st.builds(
 
 
 def _clip(targets: TeleopTargets, rt: Retargeter) -> dict[str, np.ndarray]:
-    full = np.r_[targets.arm, targets.hand, targets.body[:2], rt.torso]
+    full = np.r_[targets.arm, targets.hand, targets.body]  # the torso travels as a `torso` reading
     return dict(zip(("arm", "hand", "body"), np.split(np.clip(full, LOWER, UPPER), [14, 58]), strict=True))
 
 
@@ -183,6 +183,15 @@ def test_retarget_inverts_to_reading_up_to_the_clip(targets: TeleopTargets, seed
         value = getattr(got, group)
         assert value is not None and value.dtype == np.float32
         assert np.allclose(value, want[group], rtol=1e-6, atol=1e-6), group
+
+
+def test_a_torso_reading_moves_the_torso_and_the_neck_keeps_its_last_target() -> None:
+    rt = retargeter(random_calibration(0), torso=(0.1, 0.0, 0.0))
+    body = rt.retarget(Reading(seq=1, t=0.0, torso=np.array([0.2, 0.3, -0.1]))).body
+    assert body is not None
+    want = np.r_[rt.neck_neutral, np.clip([0.2, 0.3, -0.1], LOWER[emb.TORSO], UPPER[emb.TORSO])]
+    np.testing.assert_allclose(body, want, atol=1e-6)
+    assert rt.retarget(Reading(seq=2, t=0.0, arm={})).body is None  # no head, no torso: the group is not sent
 
 
 def test_to_reading_says_only_the_groups_set_and_passes_the_pedals() -> None:

@@ -71,6 +71,7 @@ class DeviceMessage(_message.Message):
     GLOVE_RIGHT_FIELD_NUMBER: _builtins.int
     HEAD_FIELD_NUMBER: _builtins.int
     PEDALS_FIELD_NUMBER: _builtins.int
+    TORSO_FIELD_NUMBER: _builtins.int
     type: _builtins.str
     """"hello" | "reading" """
     station: _builtins.str
@@ -105,6 +106,10 @@ class DeviceMessage(_message.Message):
 
     @_builtins.property
     def pedals(self) -> Global___DevicePedals: ...
+    @_builtins.property
+    def torso(self) -> _containers.RepeatedScalarFieldContainer[_builtins.float]:
+        """[3] yaw, pitch, roll (rad)"""
+
     def __init__(
         self,
         *,
@@ -123,10 +128,11 @@ class DeviceMessage(_message.Message):
         glove_right: _abc.Iterable[_builtins.float] | None = ...,
         head: _abc.Iterable[_builtins.float] | None = ...,
         pedals: Global___DevicePedals | None = ...,
+        torso: _abc.Iterable[_builtins.float] | None = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["pedals", b"pedals"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["arm_left", b"arm_left", "arm_right", b"arm_right", "device", b"device", "feedback", b"feedback", "glove_left", b"glove_left", "glove_right", b"glove_right", "head", b"head", "images", b"images", "operator", b"operator", "pedals", b"pedals", "privileged", b"privileged", "seq", b"seq", "station", b"station", "t", b"t", "type", b"type"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["arm_left", b"arm_left", "arm_right", b"arm_right", "device", b"device", "feedback", b"feedback", "glove_left", b"glove_left", "glove_right", b"glove_right", "head", b"head", "images", b"images", "operator", b"operator", "pedals", b"pedals", "privileged", b"privileged", "seq", b"seq", "station", b"station", "t", b"t", "torso", b"torso", "type", b"type"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
