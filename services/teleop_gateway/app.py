@@ -144,6 +144,7 @@ async def device_session(ws: WebSocket, core: TeleopCore) -> None:
             await ws.send_bytes(encode_frame(core.error(None, exc, code=503)))
             await ws.close(code=4503, reason="robot unavailable")
             return
+        await core.wait_link()  # welcome says `link: up` once readings reach the robot
         session.outbox.control(core.welcome(session))
         sender = asyncio.ensure_future(_send_loop(ws, core, session))
         while True:

@@ -173,6 +173,14 @@ class TeleopCore:
         log.info("device %s/%s connected (operator %r)", hello.station, hello.device, st.operator)
         return session
 
+    async def wait_link(self, timeout_s: float = 2.0) -> bool:
+        """Wait (up to ``timeout_s``) for the robot link a first device opened, so that its readings are forwarded
+        from the first one; True when it is up."""
+        t_end = self.loop.time() + timeout_s
+        while self.link.state != "up" and self.loop.time() < t_end:
+            await asyncio.sleep(0.005)
+        return self.link.state == "up"
+
     def welcome(self, session: Session) -> dict[str, Any]:
         st = self.station
         assert st is not None

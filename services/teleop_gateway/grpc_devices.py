@@ -97,6 +97,7 @@ class DeviceServicer(teleop_pb2_grpc.TeleopDeviceServiceServicer):
         except UnavailableError as exc:
             await context.abort(grpc.StatusCode.UNAVAILABLE, core.error(None, exc, code=503)["error"])
             return
+        await core.wait_link()  # welcome says `link: up` once readings reach the robot
         reader = asyncio.ensure_future(self._read(requests, session))
         try:
             yield map_to_reply(core.welcome(session))
