@@ -184,10 +184,8 @@ def main() -> None:
         print(json.dumps(report, indent=2))
         return
     lat = report["latency"]
-    print(f"round trip, robot's own stream: p50 {lat['direct_rtt_ms']['p50']} ms, p99 {lat['direct_rtt_ms']['p99']} ms")
-    print(
-        f"round trip, through the teleop gateway: p50 {lat['path_rtt_ms']['p50']} ms, p99 {lat['path_rtt_ms']['p99']} ms"
-    )
+    for name, key in (("the robot's own stream", "direct_rtt_ms"), ("through the teleop gateway", "path_rtt_ms")):
+        print(f"round trip, {name}: p50 {lat[key]['p50']} ms, p99 {lat[key]['p99']} ms")
     print(f"added by the teleop path: p50 {lat['added_ms']['p50']} ms, p99 {lat['added_ms']['p99']} ms "
           f"(budget {LATENCY_BUDGET_MS} ms)")  # fmt: skip
     print(f"feedback {report.get('feedback_hz')} Hz, stereo frames {report.get('stereo_frames_hz')} Hz")
