@@ -149,6 +149,8 @@ class ControlLoop:
             while not self._stop.is_set() and self.step < self.spec.max_steps:
                 if self._await_teleop:
                     self._await_operator()
+                    if self._stop.is_set() and self._operator[0] is None:
+                        break  # stopped while waiting for the operator: no tick of its own (nothing to log)
                 self._tick()
                 late = self.pacer.wait()
                 if late:
