@@ -44,7 +44,7 @@ proto: install
 lint: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(VENV)/bin/mypy services/common services/robot_gateway
+	$(VENV)/bin/mypy services/common services/robot_gateway services/teleop_gateway
 
 # docker-compose and kubectl (Debian's packages) validate the compose file and render the Kubernetes manifests, and
 # chromium with chromedriver runs the VR view's browser test,

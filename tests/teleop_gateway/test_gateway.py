@@ -155,6 +155,24 @@ def test_a_bad_reading_is_answered_and_moves_nothing(stack: Stack, episode: str)
         other.close()
 
 
+def test_out_of_range_values_are_clamped_and_counted(stack: Stack, episode: str) -> None:
+    limits = stack.gw.limits()
+    dev = Device(stack.ws_url)
+    try:
+        far = {"left": [10.0] * 7, "right": ARM["right"]}
+        for _ in range(80):
+            seq = dev.reading(arm=far)
+            time.sleep(0.02)
+        fb = dev.until(lambda m: m["type"] == "feedback" and m["acked_seq"] >= seq)
+        assert fb["clamped"] >= 80
+        state = np.asarray(stack.gw.robot_state()["qpos"], dtype=np.float32)
+        np.testing.assert_allclose(state[emb.LEFT_ARM], np.asarray(limits["upper"])[emb.LEFT_ARM], atol=1e-3)
+        metrics = httpx.get(f"http://127.0.0.1:{stack.http}/metrics", timeout=5).text
+        assert f"dexmode_teleop_clamped_total {stack.status()['clamped']}" in metrics
+    finally:
+        dev.close()
+
+
 def test_a_second_station_is_refused(stack: Stack, episode: str) -> None:
     dev = Device(stack.ws_url, station="s1")
     try:
