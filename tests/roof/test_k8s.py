@@ -76,3 +76,31 @@ def test_redis_keeps_its_data_and_needs_the_password_every_client_gets() -> None
     env = {e["name"]: e for e in gw["env"]}
     assert env["REDIS_URL"]["value"] == "redis://:$(REDIS_PASSWORD)@redis:6379/0"
     assert {"DEXMODE_ROBOT_TOKEN", "DEXMODE_VLA_TOKEN", "DEXMODE_COPILOT_TOKEN"} <= set(env)
+
+
+@pytest.mark.parametrize("overlay", OVERLAYS)
+def test_the_teleop_gateway_is_one_station_per_robot_dialing_its_gateway_by_the_service_name(overlay: str) -> None:
+    docs = render(overlay)
+    dep = by(docs, "Deployment", "teleop-gateway-robot0")
+    assert dep["spec"]["replicas"] == 1 and dep["spec"]["strategy"]["type"] == "Recreate"
+    pod = dep["spec"]["template"]["spec"]
+    assert pod["securityContext"]["runAsNonRoot"] is True
+    (tg,) = pod["containers"]
+    assert tg["image"] == "dexmode/teleop_gateway:latest"
+    robot = by(docs, "Service", "robot-gateway-robot0")
+    robot_ports = {p["name"]: p["port"] for p in robot["spec"]["ports"]}
+    args = tg["command"]
+    assert args[args.index("--robot-url") + 1] == f"http://robot-gateway-robot0:{robot_ports['http']}"
+    assert args[args.index("--robot-grpc") + 1] == f"robot-gateway-robot0:{robot_ports['teleop']}"
+    assert tg["readinessProbe"]["httpGet"] == {"path": "/readyz", "port": "http"}
+    assert tg["livenessProbe"]["httpGet"] == {"path": "/healthz", "port": "http"}
+    env = {e["name"]: e for e in tg["env"]}
+    for name, key in (("DEXMODE_TELEOP_TOKEN", "teleop-token"), ("DEXMODE_ROBOT_TOKEN", "robot-token")):
+        assert env[name]["valueFrom"]["secretKeyRef"] == {"name": "dexmode", "key": key, "optional": True}
+    mount = next(m for m in tg["volumeMounts"] if m["mountPath"] == env["DEXMODE_TELEOP_CALIBRATION_DIR"]["value"])
+    assert mount["readOnly"] is True
+    volume = next(v for v in pod["volumes"] if v["name"] == mount["name"])
+    assert volume["configMap"] == {"name": "teleop-calibration", "optional": True}
+    svc = by(docs, "Service", "teleop-gateway-robot0")
+    assert svc["spec"]["selector"] == dep["spec"]["selector"]["matchLabels"]
+    assert {p["name"]: p["port"] for p in svc["spec"]["ports"]} == {"http": 8090, "grpc": 50081}

@@ -1,6 +1,6 @@
 # DexMoDE on a cluster: the same services as docker-compose.yml. `kubectl apply -k deploy/k8s/overlays/cpu` (or gpu).
 # Needs a Secret `dexmode` first (README "Kubernetes"): redis-password (required), vla-token, copilot-token,
-# robot-token (optional; unset = no auth).
+# robot-token, teleop-token (optional; unset = no auth). A ConfigMap `teleop-calibration` is optional.
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 namespace: dexmode
@@ -12,3 +12,4 @@ resources:
   - vla-server.yaml
   - copilot-server.yaml
   - robot-gateway.yaml
+  - teleop-gateway.yaml
