@@ -43,9 +43,31 @@ def episodes(redis_url: str) -> Iterator[tuple[str, list[str]]]:
     _delete(redis_url, ids)
 
 
-def _record(url: str, eid: str, task: str, ticks: int, image_every: int, seed: int = 0) -> None:
+@pytest.fixture
+def bad(redis_url: str, episodes: tuple[str, list[str]]) -> Iterator[dict[str, str]]:
+    """Episodes of the same task that cannot be exported: kind -> id (the recording one's writer left open)."""
+    task, _ = episodes
+    ids = {kind: f"ds-{kind}-{uuid.uuid4().hex[:8]}" for kind in ("unknown", "recording", "head_only", "no_images")}
+    writer = EpisodeWriter(redis_url, ids["recording"], task=task, instruction=f"do {task}")
+    record_synthetic_episode(writer, ids["recording"], 20, image_every=1)  # flushed, still recording
+    _record(redis_url, ids["head_only"], task, 30, image_every=1, cameras=("head_left",))
+    _record(redis_url, ids["no_images"], task, 30, image_every=1, cameras=())
+    yield ids
+    writer.close()
+    _delete(redis_url, list(ids.values()))
+
+
+def _record(
+    url: str,
+    eid: str,
+    task: str,
+    ticks: int,
+    image_every: int,
+    seed: int = 0,
+    cameras: tuple[str, ...] = emb.VLA_CAMERAS,
+) -> None:
     with EpisodeWriter(url, eid, task=task, instruction=f"do {task}", seed=seed) as w:
-        record_synthetic_episode(w, eid, ticks, seed=seed, image_every=image_every)
+        record_synthetic_episode(w, eid, ticks, seed=seed, image_every=image_every, cameras=cameras)
 
 
 def _delete(url: str, ids: list[str]) -> None:
@@ -237,6 +259,56 @@ def test_bad_input_is_one_line(redis_url, episodes, tmp_path):
     assert not (tmp_path / "a").exists() and (tmp_path / "other/notes.txt").read_text() == "mine"
 
 
+def _reasons(bad: dict[str, str]) -> dict[str, str]:
+    hint = "(collect with `dexmode collect`, which logs the three VLA cameras)"
+    return {
+        bad["unknown"]: "not found in the episode log",
+        bad["recording"]: "still recording",
+        bad["head_only"]: f"logged without wrist_left, wrist_right {hint}",
+        bad["no_images"]: f"logged without head_left, wrist_left, wrist_right {hint}",
+    }
+
+
+def _exported_at(url: str, ids: list[str]) -> list[float | None]:
+    with EpisodeReader(url) as reader:
+        return [reader.metadata(e).exported_at for e in ids]
+
+
+def test_bad_episodes_are_skipped_with_a_reason_and_the_rest_exported(redis_url, episodes, bad, tmp_path):
+    task, ids = episodes
+    result = export_dataset(redis_url, tmp_path / "a", [ids[0], *bad.values()], progress=False)
+    assert result.added == [ids[0]] and result.total_episodes == 1
+    assert result.skipped == _reasons(bad)
+    assert _exported_at(redis_url, [ids[0]]) != [None]
+    assert _exported_at(redis_url, [bad["recording"], bad["head_only"], bad["no_images"]]) == [None] * 3
+    # Without ids: the recording episode is passed over silently, the camera-less ones are reported.
+    by_task = export_dataset(redis_url, tmp_path / "a", task=task, progress=False)
+    assert by_task.added == [ids[1]] and by_task.already == [ids[0]]
+    assert by_task.skipped == {e: _reasons(bad)[e] for e in (bad["head_only"], bad["no_images"])}
+
+
+def test_an_earlier_plan_drops_what_cannot_be_exported_now(redis_url, episodes, bad, tmp_path):
+    _, ids = episodes
+    (tmp_path / "ds/.export").mkdir(parents=True)
+    (tmp_path / "ds/.export/plan.json").write_text(json.dumps({bad["head_only"]: "x", bad["unknown"]: "y"}))
+    result = export_dataset(redis_url, tmp_path / "ds", ids[:1], progress=False)
+    assert result.added == ids[:1]
+    assert set(result.skipped) == {bad["head_only"], bad["unknown"]}
+    assert not (tmp_path / "ds/.export").exists()
+
+
+def test_nothing_exportable_is_one_line_naming_the_skipped(redis_url, bad, tmp_path, monkeypatch):
+    with pytest.raises(ExportError) as err:
+        export_dataset(redis_url, tmp_path / "a", list(bad.values()), progress=False)
+    reasons = ", ".join(f"{e} ({why})" for e, why in _reasons(bad).items())
+    assert str(err.value) == f"no episodes to export; skipped: {reasons}"
+    monkeypatch.setattr(export_mod, "SHOWN_SKIPPED", 1)
+    with pytest.raises(ExportError, match=r"skipped: \S+ \(not found in the episode log\), and 3 more$"):
+        export_dataset(redis_url, tmp_path / "a", list(bad.values()), progress=False)
+    assert not (tmp_path / "a").exists()
+    assert _exported_at(redis_url, [bad["head_only"], bad["no_images"]]) == [None, None]
+
+
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
     exe = Path(sys.executable).with_name("dexmode")
     return subprocess.run([str(exe), "dataset", "export", *args], capture_output=True, text=True, timeout=120)
@@ -257,3 +329,22 @@ def test_cli_exports_as_json_and_fails_in_one_line(redis_url, episodes, tmp_path
     bad = _cli("--out", str(tmp_path / "file"), "--episodes", ids[0], "--redis-url", redis_url)
     assert bad.returncode == 1 and len(bad.stderr.strip().splitlines()) == 1
     assert _cli("--redis-url", redis_url).returncode == 2  # --out is required
+
+
+def test_cli_reports_skipped_episodes_and_exits_1_when_none_is_left(redis_url, episodes, bad, tmp_path):
+    _, ids = episodes
+    url = ["--redis-url", redis_url]
+    mixed = [bad["unknown"], ids[0], bad["recording"], bad["head_only"]]
+    done = _cli("--out", str(tmp_path / "ds"), "--episodes", ",".join(mixed), *url, "--json")
+    assert done.returncode == 0, done.stderr
+    record = json.loads(done.stdout)
+    assert record["added"] == [ids[0]]
+    expected = {e: _reasons(bad)[e] for e in (bad["unknown"], bad["recording"], bad["head_only"])}
+    assert record["skipped"] == expected
+    assert done.stderr.strip().splitlines() == [f"skipped {e}: {why}" for e, why in expected.items()]
+    assert _exported_at(redis_url, [bad["recording"], bad["head_only"]]) == [None, None]
+    failed = _cli("--out", str(tmp_path / "x"), "--episodes", bad["unknown"], "--episodes", bad["head_only"], *url)
+    assert failed.returncode == 1 and failed.stdout == ""
+    lines = failed.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: no episodes to export; skipped: ")
+    assert bad["unknown"] in lines[0] and bad["head_only"] in lines[0]

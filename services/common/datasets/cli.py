@@ -29,7 +29,10 @@ def export(
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
-    """Export episodes to a LeRobotDataset v3.0 (parquet, mp4 per camera, meta); resumable and idempotent."""
+    """Export episodes to a LeRobotDataset v3.0 (parquet, mp4 per camera, meta); resumable and idempotent.
+
+    Unknown, still-recording and camera-less episodes are skipped, each named on stderr; exit 1 when none is left.
+    """
     from services.common.datasets import export_dataset
     from services.common.errors import DexmodeError
     from services.common.store import open_store
@@ -41,6 +44,8 @@ def export(
     except (DexmodeError, OSError) as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(1) from None
+    for eid, reason in result.skipped.items():
+        typer.secho(f"skipped {eid}: {reason}", fg=typer.colors.YELLOW, err=True)
     record = dataclasses.asdict(result)
     record["seconds"] = round(result.seconds, 3)
     if as_json:
@@ -48,5 +53,6 @@ def export(
         return
     typer.echo(
         f"{out}: +{len(result.added)} episodes ({result.frames_written} frames written), "
-        f"{len(result.already)} already in; now {result.total_episodes} episodes, {result.total_frames} frames"
+        f"{len(result.already)} already in, {len(result.skipped)} skipped; "
+        f"now {result.total_episodes} episodes, {result.total_frames} frames"
     )
