@@ -6,6 +6,7 @@ robot) in real time, logging to a Redis this session started.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -236,3 +237,36 @@ def test_the_robot_holds_when_the_teleop_gateway_dies(stack: Stack, redis_url: s
     assert before and before[-1].hand_source == ("teleop", "teleop")
     held = next(f for f in after if f.hand_source == ("hold", "hold"))
     assert held.wall_time - killed_at <= 0.1
+
+
+def test_with_a_token_devices_and_the_view_need_it(tmp_path: Any, redis_url: str) -> None:
+    from websockets.exceptions import InvalidStatus
+
+    rest, grpc_port, http, dev_grpc = free_port(), free_port(), free_port(), free_port()
+    robot = procs.null_gateway(rest, grpc_port, redis_url, tmp_path).start()
+    teleop = None
+    try:
+        procs.wait_http_ready(f"http://127.0.0.1:{rest}/readyz", robot)
+        cmd = [*procs.DEXMODE, "serve", "teleop", "--port", str(http), "--grpc-port", str(dev_grpc),
+               "--host", "127.0.0.1", "--robot-url", f"http://127.0.0.1:{rest}",
+               "--robot-grpc", f"127.0.0.1:{grpc_port}"]  # fmt: skip
+        teleop = procs.Proc("teleop-auth", cmd, tmp_path, {"DEXMODE_TELEOP_TOKEN": "s3cret"}).start()
+        procs.wait_http_ready(f"http://127.0.0.1:{http}/readyz", teleop)  # the probes stay open
+        for path in ("/v1/devices", "/v1/view"):
+            with pytest.raises(InvalidStatus):
+                connect(f"ws://127.0.0.1:{http}{path}", open_timeout=5).__enter__()
+        with connect(f"ws://127.0.0.1:{http}/v1/devices", additional_headers={"authorization": "Bearer s3cret"},
+                     open_timeout=5) as ws:  # fmt: skip
+            ws.send(encode_frame({"type": "hello", "station": "s", "device": "d"}))
+            assert decode_frame(ws.recv(timeout=10))["type"] == "welcome"
+        with connect(f"ws://127.0.0.1:{http}/v1/view?token=s3cret", open_timeout=5) as view:
+            assert json.loads(view.recv(timeout=10))["view"] == "status"
+        with grpc.insecure_channel(f"127.0.0.1:{dev_grpc}") as ch:
+            stub = teleop_pb2_grpc.TeleopDeviceServiceStub(ch)
+            with pytest.raises(grpc.RpcError) as err:
+                list(stub.Connect(iter([teleop_pb2.DeviceMessage(type="hello", station="s", device="g")]), timeout=10))
+            assert err.value.code() == grpc.StatusCode.UNAUTHENTICATED
+    finally:
+        if teleop is not None:
+            teleop.stop()
+        robot.stop()
