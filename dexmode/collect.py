@@ -239,7 +239,7 @@ def _command() -> Any:
 
         try:
             task_info(task)
-            report = run_collect(task, episodes, seed, gateway, teleop, out / "logs", not as_json, copilot)
+            report = run_collect(task, episodes, seed, gateway, teleop, out / "logs", True, copilot)  # bar: stderr
         except (DexmodeError, LaunchError, OSError) as exc:
             typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
             raise typer.Exit(1) from None

@@ -31,11 +31,11 @@ from services.copilot_server.checkpoint import AXES, ObsSpec, SkillConfig, avail
 from services.copilot_server.experts import ExpertMixture, load_student_policy
 from services.copilot_server.policy import StudentPolicy
 
-STEPS = Counter("copilot_steps_total", "Copilot policy steps", ["skill"])
+STEPS = Counter("dexmode_copilot_steps_total", "Copilot policy steps", ["skill"])
 STEP_SECONDS = Histogram(
-    "copilot_step_seconds", "Copilot step time in the core", buckets=(1e-4, 2.5e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2)
+    "dexmode_copilot_step_seconds", "Copilot step time in the core", buckets=(1e-4, 2.5e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2)
 )
-STREAMS = Gauge("copilot_active_streams", "Open Control streams")
+STREAMS = Gauge("dexmode_copilot_active_streams", "Open Control streams")
 
 
 def step_features(cfg: SkillConfig, obs: HandObservation) -> Float[np.ndarray, " s"]:

@@ -38,6 +38,10 @@ class ServeOptions(Settings):
         grace_s: seconds open calls get on SIGTERM.
         checkpoints: checkpoint root; None = the shipped ones.
         skills: the skills to serve (``DEXMODE_COPILOT_SKILLS=rotate,hold``); None (or empty) = all of them.
+        max_connection_age_s: clients are asked to reconnect after this long, so ``dns:///`` clients re-resolve
+            and replicas added later get new streams; None (or "") = never (see ``ServerOptions``).
+        max_connection_age_grace_s: how long streams still open on an aged connection may go on; None (the
+            default) = until they end, so an engaged hand's ``Control`` stream is never cut.
     """
 
     model_config = SettingsConfigDict(env_prefix="DEXMODE_COPILOT_")
@@ -49,6 +53,8 @@ class ServeOptions(Settings):
     grace_s: float = 5.0
     checkpoints: Path | None = None
     skills: Annotated[tuple[str, ...] | None, NoDecode] = None
+    max_connection_age_s: Annotated[float | None, EmptyIsNone] = ServerOptions.max_connection_age_s
+    max_connection_age_grace_s: Annotated[float | None, EmptyIsNone] = ServerOptions.max_connection_age_grace_s
 
     @pydantic.field_validator("skills", mode="before")
     @classmethod
@@ -87,6 +93,8 @@ async def build(options: ServeOptions, engine: CopilotEngine | None = None) -> G
             token=options.token,
             grace_s=options.grace_s,
             metrics_port=options.metrics_port,
+            max_connection_age_s=options.max_connection_age_s,
+            max_connection_age_grace_s=options.max_connection_age_grace_s,
         )
     )
     copilot_pb2_grpc.add_CopilotServiceServicer_to_server(CopilotServicer(engine), server.server)

@@ -88,7 +88,7 @@ class Status(BaseModel):
 
 def problems(*statuses: int) -> dict[int | str, dict[str, Any]]:
     """The ``responses=`` of a route: each status answered as a :class:`Problem` in ``application/problem+json``."""
-    text = {401: "missing or wrong bearer token", 404: "no such episode", 409: "conflicts with the robot's state",
-            422: "invalid request", 503: "not ready"}  # fmt: skip
+    text = {400: "a body that is not JSON text", 401: "missing or wrong bearer token", 404: "no such episode",
+            409: "conflicts with the robot's state", 422: "invalid request", 503: "not ready"}  # fmt: skip
     schema = {"$ref": "#/components/schemas/Problem"}
     return {s: {"description": text.get(s, "problem"), "content": {PROBLEM: {"schema": schema}}} for s in statuses}

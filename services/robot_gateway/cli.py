@@ -47,7 +47,13 @@ def serve(
     and ``.env``.
     """
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering unless told otherwise
-    logging.basicConfig(level=log_level.upper(), format="%(asctime)s robot_gateway %(levelname)s %(name)s: %(message)s")
+    if os.environ.get("DEXMODE_LOG_FORMAT") == "json":  # the same JSON lines as every DexMoDE service
+        from services.common.grpc_server.json_logging import configure_json_logging
+
+        configure_json_logging("robot_gateway", log_level)
+    else:
+        fmt = "%(asctime)s robot_gateway %(levelname)s %(name)s: %(message)s"
+        logging.basicConfig(level=log_level.upper(), format=fmt)
     from services.common.errors import DexmodeError
     from services.robot_gateway.backends import backend_options
     from services.robot_gateway.config import GatewayConfig

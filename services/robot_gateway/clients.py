@@ -1,4 +1,8 @@
-"""The gateway's only door to the servers: adapters over ``services.common.clients`` (no torch)."""
+"""The gateway's only door to the servers: adapters over ``services.common.clients`` (no torch).
+
+Request ids: the scheduler binds one per chunk request and the copilot link one per Control stream
+(``services.common.net.request_id_scope``); the clients send the bound id as ``x-request-id``.
+"""
 
 from __future__ import annotations
 

@@ -3,7 +3,9 @@
 The loop pushes a :class:`HandObservation` at the copilot's rate (latest wins, never blocks) and
 reads the newest :class:`HandCommand` target back; an answer older than ``stale_s`` counts as
 missing, so a dead copilot degrades that hand to hold. A broken stream is reopened with back-off
-while the hand stays engaged (the server starts a fresh history on every new stream).
+while the hand stays engaged (the server starts a fresh history on every new stream). Each stream gets a
+request id, bound while it is open (the copilot client sends it as ``x-request-id``) and named in the
+``copilot_up`` / ``copilot_lost`` events.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from services.common.net import request_id_scope
 from services.common.types import HandCommand, HandObservation
 
 StreamFn = Callable[[Iterator[HandObservation]], Iterator[HandCommand]]
@@ -96,14 +99,17 @@ class CopilotLink:
         reported_down = False
         while not self._stop.is_set():
             done = threading.Event()
+            rid = ""
             try:
-                for cmd in self._open(self._requests(done)):
-                    with self._lock:
-                        self._latest = (np.asarray(cmd.target, dtype=np.float32), time.monotonic())
-                    self.commands += 1
-                    if not self.up:
-                        self.up, reported_down = True, False
-                        self.events.append(("copilot_up", {"side": self.side, "skill": self.skill}))
+                with request_id_scope() as rid:  # one id per stream: the client sends the bound one
+                    for cmd in self._open(self._requests(done)):
+                        with self._lock:
+                            self._latest = (np.asarray(cmd.target, dtype=np.float32), time.monotonic())
+                        self.commands += 1
+                        if not self.up:
+                            self.up, reported_down = True, False
+                            up = {"side": self.side, "skill": self.skill, "request_id": rid}
+                            self.events.append(("copilot_up", up))
                 if self._stop.is_set():
                     return
                 raise ConnectionError("stream ended by the server")
@@ -117,5 +123,5 @@ class CopilotLink:
                 if not reported_down:
                     reported_down = True
                     err = f"{type(exc).__name__}: {exc}"[:300].splitlines()[0]
-                    self.events.append(("copilot_lost", {"side": self.side, "error": err}))
+                    self.events.append(("copilot_lost", {"side": self.side, "error": err, "request_id": rid}))
                 self._stop.wait(self.retry_s)

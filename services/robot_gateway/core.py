@@ -22,6 +22,7 @@ from services.robot_gateway.clients import MakeInfer
 from services.robot_gateway.config import EpisodeSpec, GatewayConfig
 from services.robot_gateway.loop import ControlLoop, LoopDeps, OpenCopilot
 from services.robot_gateway.sinks import EpisodeSink, MemorySink, TeeSink
+from services.robot_gateway.stats import GatewayTotals
 from services.robot_gateway.teleop import FeedbackHub, TeleopInbox
 
 SinkFactory = Callable[[str, EpisodeSpec], EpisodeSink]
@@ -62,6 +63,8 @@ class GatewayCore:
         self._keep = keep_episodes
         self._operator = False
         self.started_at = time.time()
+        self.totals = GatewayTotals()
+        """Every episode's counters added up, for ``/metrics``: they never reset while the gateway runs."""
 
     def start(self) -> None:
         with self.backend_lock:
@@ -116,7 +119,7 @@ class GatewayCore:
             infer = self._make_infer(spec) if self._make_infer is not None and spec.needs_vla else None
             deps = LoopDeps(
                 self.backend, sink, infer, self._open_copilot, self.teleop, self.feedback,
-                self.estop_event, self.backend_lock, self.copilot_hz,
+                self.estop_event, self.backend_lock, self.copilot_hz, totals=self.totals,
             )  # fmt: skip
             loop = ControlLoop(eid, spec, self.cfg, deps)
             self._episodes[eid], self._views[eid] = loop, view

@@ -105,6 +105,11 @@ class RedisSink:
     def image(self, step: int, camera: str, rgb: np.ndarray, sim_time: float) -> None:
         self._put("image", (step, camera, rgb, time.time()))
 
+    def backlog(self) -> tuple[int, int]:
+        """(records not yet in Redis: queued here or in the writer, of those spilled to disk), for ``/metrics``."""
+        st = self.writer.stats()
+        return len(self._pending) + st.pending, st.spilled
+
     def close(self) -> None:
         """Encode what is queued, then flush the writer."""
         with self._cond:

@@ -42,7 +42,7 @@ from services.robot_gateway.pacing import Pacer
 from services.robot_gateway.safety import SafetyLayer
 from services.robot_gateway.scheduler import ChunkScheduler, InferFn
 from services.robot_gateway.sinks import EpisodeSink, TickRecord
-from services.robot_gateway.stats import LoopStats
+from services.robot_gateway.stats import GatewayTotals, LoopStats
 from services.robot_gateway.teleop import FeedbackHub, TeleopInbox
 
 log = logging.getLogger(__name__)
@@ -62,6 +62,8 @@ class LoopDeps:
     estop: threading.Event = field(default_factory=threading.Event)
     backend_lock: threading.Lock = field(default_factory=threading.Lock)
     copilot_hz: float = 20.0
+    totals: GatewayTotals = field(default_factory=GatewayTotals)
+    """The gateway's counters across episodes (its ``/metrics``); the loop adds its own to them."""
 
 
 class ControlLoop:
@@ -81,7 +83,7 @@ class ControlLoop:
                 real_time_chunking=spec.real_time_chunking,
             )  # fmt: skip
         self.pacer = Pacer(self.dt, paced=clock.mode != "lockstep", warm=self._warm_caches)
-        self.stats = LoopStats()
+        self.stats = LoopStats(deps.totals)
         self.step = 0
         self.status = "pending"
         self.reason = ""
@@ -136,7 +138,7 @@ class ControlLoop:
 
     def emit(self, kind: str, **fields: Any) -> None:
         """Log an event at the current step (loop thread only)."""
-        self.stats.count_event(kind)
+        self.stats.count_event(kind, fields)
         self.deps.sink.event(kind, self.step, fields)
 
     def post_event(self, kind: str, **fields: Any) -> None:
@@ -244,7 +246,7 @@ class ControlLoop:
         self._record(st, sent, vla, composed, 0.0, "ok")  # built and dropped: the sink never sees it
 
     def _overrun(self, late_s: float) -> None:
-        self.stats.overruns += 1
+        self.stats.overrun()
         if self.stats.should_log("overrun"):
             self.emit("overrun", late_ms=round(late_s * 1e3, 3), total=self.stats.overruns)
 

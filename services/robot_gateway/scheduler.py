@@ -4,10 +4,13 @@ The loop asks :meth:`ChunkScheduler.wants_observation` each tick; when the newes
 fewer than ``threshold`` actions (and no request is in flight, and no retry back-off is running)
 it builds an observation and :meth:`submit`\\ s it. :meth:`poll` places arrived chunks on the tick
 line: in real time at the tick they are picked up, in lockstep at ``submit tick + latency ticks``.
+Each request gets a request id, bound while ``infer`` runs (the VLA client sends it as ``x-request-id``,
+the server logs it) and written into the request's ``chunk`` or ``vla_error`` event.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import queue
 import threading
@@ -17,8 +20,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from services.common.net import request_id_scope
 from services.common.types import ActionChunk, Observation
 from services.robot_gateway.chunks import ChunkBuffer
+
+log = logging.getLogger(__name__)
 
 InferFn = Callable[..., ActionChunk]
 """``infer(obs)`` → chunk; with real-time chunking ``infer(obs, previous_tail=..., expected_delay_steps=...)``.
@@ -31,6 +37,7 @@ class _Result:
     submit_step: int
     latency_s: float
     error: str = ""
+    request_id: str = ""
 
 
 @dataclass
@@ -63,6 +70,7 @@ class ChunkScheduler:
         retry_s: back-off after a failed request, doubling up to ``max_retry_s``.
         real_time_chunking: send the unexecuted tail of the newest chunk and the expected delay in ticks with
             each request, so the next chunk starts on what the robot is doing (:mod:`services.vla_server.rtc`).
+        episode_id: named in the log line of each request.
     """
 
     def __init__(
@@ -76,8 +84,10 @@ class ChunkScheduler:
         max_retry_s: float = 1.0,
         lockstep_timeout_s: float = 30.0,
         real_time_chunking: bool = False,
+        episode_id: str = "",
     ) -> None:
         self._infer = infer
+        self.episode_id = episode_id
         self.threshold, self.dt, self.lockstep = threshold, dt, lockstep
         self.fixed_latency_ticks = fixed_latency_ticks
         self._retry0, self._retry_max, self._lock_timeout = retry_s, max_retry_s, lockstep_timeout_s
@@ -146,7 +156,7 @@ class ChunkScheduler:
             self.stats.failures += 1
             self._next_try = time.monotonic() + self._retry
             self._retry = min(self._retry * 2, self._retry_max)
-            events = [("vla_error", {"error": res.error, "latency_ms": ms})]
+            events = [("vla_error", {"error": res.error, "latency_ms": ms, "request_id": res.request_id})]
             if self.alive:
                 self.alive = False
                 buffer.clear()  # never execute a plan from a server we just lost
@@ -165,7 +175,8 @@ class ChunkScheduler:
         chunk = res.chunk
         info = {"obs_step": aligned.start, "arrival": arrival, "latency_ms": round(ms, 3),
                 "server_ms": round(chunk.server_ms, 3), "checkpoint_id": chunk.checkpoint_id,
-                "expert_counts": [int(x) for x in chunk.expert_counts]}  # MoE routing telemetry  # fmt: skip
+                "expert_counts": [int(x) for x in chunk.expert_counts],  # MoE routing telemetry
+                "request_id": res.request_id}  # fmt: skip
         events = [("chunk", info)]
         if not self.alive:
             self.alive = True
@@ -178,10 +189,12 @@ class ChunkScheduler:
             if item is None:
                 return
             obs, step, rtc = item
-            t0 = time.perf_counter()
-            try:
-                chunk: ActionChunk | None = self._infer(obs, **rtc)
-                err = ""
-            except Exception as exc:  # any failure degrades to hold; the loop logs it
-                chunk, err = None, describe(exc)
-            self._results.put(_Result(chunk, step, time.perf_counter() - t0, err))
+            with request_id_scope() as rid:
+                log.debug("vla request %s at step %d", rid, step, extra={"episode_id": self.episode_id, "step": step})
+                t0 = time.perf_counter()
+                try:
+                    chunk: ActionChunk | None = self._infer(obs, **rtc)
+                    err = ""
+                except Exception as exc:  # any failure degrades to hold; the loop logs it
+                    chunk, err = None, describe(exc)
+            self._results.put(_Result(chunk, step, time.perf_counter() - t0, err, rid))

@@ -7,6 +7,7 @@ also reads ``DEXMODE_TELEOP_<NAME>`` (see ``services/teleop_gateway/README.md``)
 from __future__ import annotations
 
 import logging
+import os
 from typing import Annotated
 
 import typer
@@ -24,9 +25,14 @@ def serve(
     log_level: Annotated[str, typer.Option(help="Log level.")] = "info",
 ) -> None:
     """Serve one operator station's devices to one robot gateway until SIGINT/SIGTERM."""
-    logging.basicConfig(
-        level=log_level.upper(), format="%(asctime)s teleop_gateway %(levelname)s %(name)s: %(message)s"
-    )
+    json_logs = os.environ.get("DEXMODE_LOG_FORMAT") == "json"
+    if json_logs:  # the same JSON lines as every DexMoDE service
+        from services.common.grpc_server.json_logging import configure_json_logging
+
+        configure_json_logging("teleop_gateway", log_level)
+    else:
+        fmt = "%(asctime)s teleop_gateway %(levelname)s %(name)s: %(message)s"
+        logging.basicConfig(level=log_level.upper(), format=fmt)
     import uvicorn
 
     from services.common.errors import DexmodeError
@@ -38,4 +44,7 @@ def serve(
     except DexmodeError as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(1) from None
-    uvicorn.run(create_app(cfg), host=cfg.host, port=cfg.port, log_level="warning", access_log=False)
+    log_config = None if json_logs else uvicorn.config.LOGGING_CONFIG  # None: uvicorn's records go to our handler
+    uvicorn.run(
+        create_app(cfg), host=cfg.host, port=cfg.port, log_level="warning", access_log=False, log_config=log_config
+    )

@@ -45,14 +45,18 @@ log = logging.getLogger(__name__)
 
 BATCH_SIZE = Histogram("dexmode_vla_batch_size", "Requests per model call", buckets=(1, 2, 4, 8, 16, 32, 64))
 QUEUE_DEPTH = Gauge("dexmode_vla_queue_depth", "Requests waiting for a batch")
-QUEUE_MS = Histogram(
-    "dexmode_vla_queue_ms", "Time a request waited before compute", buckets=(0.5, 1, 2, 5, 10, 25, 50, 100, 250, 1000)
+QUEUE_SECONDS = Histogram(
+    "dexmode_vla_queue_seconds",
+    "Time a request waited before compute",
+    buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0),
 )
-INFER_MS = Histogram(
-    "dexmode_vla_infer_ms", "Model call latency (one batch)", buckets=(1, 2, 5, 10, 20, 50, 100, 250, 500, 1000, 5000)
+INFER_SECONDS = Histogram(
+    "dexmode_vla_infer_seconds",
+    "Model call latency (one batch)",
+    buckets=(0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 5.0),
 )
-MODEL_CALLS = Counter("dexmode_vla_model_calls", "Batched model calls")
-DROPPED = Counter("dexmode_vla_dropped", "Requests dropped before compute", ["reason"])
+MODEL_CALLS = Counter("dexmode_vla_model_calls_total", "Batched model calls")
+DROPPED = Counter("dexmode_vla_dropped_total", "Requests dropped before compute", ["reason"])
 
 ResizePolicy = Literal["exact", "pad"]
 RESIZE_POLICIES: tuple[str, ...] = ("exact", "pad")
@@ -402,16 +406,16 @@ class VlaEngine:
             self.model_calls += 1
         MODEL_CALLS.inc()
         BATCH_SIZE.observe(len(items))
+        INFER_SECONDS.observe(t1 - t0)
         infer_ms = 1e3 * (t1 - t0)
-        INFER_MS.observe(infer_ms)
         for k, item in enumerate(items):
             if not np.isfinite(actions[k]).all():  # this request alone; its batch-mates are unaffected
                 item.error = ValidationError(
                     "observation", "the model produced non-finite actions for this input (state/force/tactile scale?)"
                 )
                 continue
+            QUEUE_SECONDS.observe(t0 - item.t_enqueue)
             queue_ms = 1e3 * (t0 - item.t_enqueue)
-            QUEUE_MS.observe(queue_ms)
             total_ms = 1e3 * (t1 - item.t_enqueue)
             chunk = ActionChunk(
                 actions=actions[k],

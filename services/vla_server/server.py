@@ -51,6 +51,9 @@ class VlaServerConfig(Settings):
         grace_s: seconds in-flight calls get on shutdown.
         drain_s: pause after turning NOT_SERVING so load balancers stop routing before new calls are refused.
         max_request_bytes: larger Infer requests are INVALID_ARGUMENT.
+        max_connection_age_s: clients are asked to reconnect after this long, so ``dns:///`` clients re-resolve
+            and replicas added later get traffic; None (or "") = never (see ``ServerOptions``).
+        max_connection_age_grace_s: how long calls still open on an aged connection may go on; None = until done.
     """
 
     model_config = SettingsConfigDict(env_prefix="DEXMODE_VLA_", env_nested_delimiter="__")
@@ -69,6 +72,8 @@ class VlaServerConfig(Settings):
     grace_s: float = 10.0
     drain_s: float = 0.0
     max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES
+    max_connection_age_s: Annotated[float | None, EmptyIsNone] = ServerOptions.max_connection_age_s
+    max_connection_age_grace_s: Annotated[float | None, EmptyIsNone] = ServerOptions.max_connection_age_grace_s
 
 
 class VlaServer:
@@ -106,6 +111,8 @@ class VlaServer:
                 grace_s=c.grace_s,
                 drain_s=c.drain_s,
                 metrics_port=c.metrics_port,
+                max_connection_age_s=c.max_connection_age_s,
+                max_connection_age_grace_s=c.max_connection_age_grace_s,
             )
         )
         vla_pb2_grpc.add_VlaServiceServicer_to_server(self.servicer, self.grpc.server)

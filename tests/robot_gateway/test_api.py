@@ -42,7 +42,7 @@ def test_episode_lifecycle_and_409(client: TestClient) -> None:
     assert stopped["status"] == "stopped" and stopped["metrics"]["ticks"] == stopped["step"]
     assert [e["id"] for e in client.get("/v1/episodes").json()["episodes"]] == [eid]
     assert post(client, max_steps=5).status_code == 201  # the robot is free again
-    assert "dexmode_gateway_ticks" in client.get("/metrics").text
+    assert "dexmode_gateway_ticks_total" in client.get("/metrics").text
 
 
 def test_estop_refuses_new_episodes_until_reset(client: TestClient) -> None:

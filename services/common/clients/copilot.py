@@ -7,7 +7,9 @@
         cmd = hand.step(hand_obs)             # the server keeps the 3-step history of this stream
 
 gRPC failures become domain errors: INVALID_ARGUMENT -> ValidationError, NOT_FOUND -> NotFoundError,
-UNAVAILABLE / DEADLINE_EXCEEDED -> UnavailableError.
+UNAVAILABLE / DEADLINE_EXCEEDED -> UnavailableError. A ``dns:///`` target is balanced round-robin over its
+replicas. Every call, and every ``Control`` stream, carries ``x-request-id`` metadata: the id given, else the
+one bound with ``services.common.net.request_id_scope``, else a fresh one.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from types import TracebackType
 import grpc
 
 from services.common.errors import DexmodeError, NotFoundError, UnavailableError, ValidationError
+from services.common.net import REQUEST_ID_KEY, balanced_channel_options, request_id_metadata
 from services.common.proto_gen.dexmode.v1 import copilot_pb2, copilot_pb2_grpc
 from services.common.tls import load_tls, open_channel
 from services.common.types import HandCommand, HandObservation
@@ -81,14 +84,13 @@ class CopilotClient:
         self.target = target
         self.timeout = timeout
         token = os.environ.get(TOKEN_ENV) if token is None else token
-        self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
-        options = [("grpc.lb_policy_name", "round_robin"), ("grpc.enable_retries", 1)]
-        self._channel = open_channel(target, options, load_tls())
+        self._metadata: tuple[tuple[str, str], ...] = (("authorization", f"Bearer {token}"),) if token else ()
+        self._channel = open_channel(target, balanced_channel_options(), load_tls())
         self._stub = copilot_pb2_grpc.CopilotServiceStub(self._channel)
 
     def list_skills(self) -> list[SkillInfo]:
         try:
-            resp = self._stub.ListSkills(copilot_pb2.ListSkillsRequest(), timeout=self.timeout, metadata=self._metadata)
+            resp = self._stub.ListSkills(copilot_pb2.ListSkillsRequest(), timeout=self.timeout, metadata=self._md())
         except grpc.RpcError as err:
             raise _domain_error(err) from None
         return [SkillInfo.from_proto(s) for s in resp.skills]
@@ -96,14 +98,17 @@ class CopilotClient:
     def act(self, obs: HandObservation, timeout: float | None = None) -> HandCommand:
         """One stateless step: the server fills the history with this observation."""
         try:
-            resp = self._stub.Act(obs.to_proto(), timeout=timeout or self.timeout, metadata=self._metadata)
+            resp = self._stub.Act(obs.to_proto(), timeout=timeout or self.timeout, metadata=self._md())
         except grpc.RpcError as err:
             raise _domain_error(err) from None
         return HandCommand.from_proto(resp)
 
-    def control(self, timeout: float | None = None) -> HandControl:
-        """Open one ``Control`` stream for one engaged hand (use as a context manager)."""
-        return HandControl(self._stub, self._metadata, timeout)
+    def control(self, timeout: float | None = None, request_id: str | None = None) -> HandControl:
+        """Open one ``Control`` stream for one engaged hand (use as a context manager); one request id per stream."""
+        return HandControl(self._stub, self._md(request_id), timeout)
+
+    def _md(self, request_id: str | None = None) -> tuple[tuple[str, str], ...]:
+        return (*self._metadata, request_id_metadata(request_id))
 
     def wait_ready(self, timeout: float = 5.0) -> None:
         """Block until the channel is connected or raise UnavailableError."""
@@ -129,6 +134,8 @@ class HandControl:
     """
 
     def __init__(self, stub: copilot_pb2_grpc.CopilotServiceStub, metadata: tuple, timeout: float | None) -> None:
+        self.request_id = dict(metadata).get(REQUEST_ID_KEY, "")
+        """The ``x-request-id`` this stream was opened with."""
         self._requests: queue.SimpleQueue[object] = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._call = stub.Control(self._iter_requests(), metadata=metadata, timeout=timeout)

@@ -3,9 +3,11 @@
     with VlaClient("dns:///vla_server:50051", timeout=1.0) as vla:
         chunk = vla.infer(observation, seed=7)      # ActionChunk, actions [50, 64] float32
 
-``dns:///host:port`` resolves every replica behind one name and spreads calls round-robin;
-a call answered UNAVAILABLE is retried with exponential backoff inside its deadline. Other
-failures surface as ``grpc.RpcError`` with the server's status code and message.
+``dns:///host:port`` resolves every replica behind one name and spreads calls round-robin (the servers
+cap connection age, so replicas added later are found on a reconnect); a call answered UNAVAILABLE is
+retried with exponential backoff inside its deadline. Other failures surface as ``grpc.RpcError`` with
+the server's status code and message. Every call carries ``x-request-id`` metadata: the id bound with
+``services.common.net.request_id_scope``, else a fresh one (the same id for its retries).
 
 ``VlaMetadata`` and ``synthetic_observation`` live in ``services.common.vla_values`` (the server uses
 them too) and are re-exported here.
@@ -14,7 +16,6 @@ them too) and are re-exported here.
 from __future__ import annotations
 
 import asyncio
-import json
 import os
 import random
 import time
@@ -26,6 +27,7 @@ import grpc
 import numpy as np
 
 from services.common.codec import encode_tensor
+from services.common.net import balanced_channel_options, request_id_metadata
 from services.common.proto_gen.dexmode.v1 import vla_pb2, vla_pb2_grpc
 from services.common.tls import load_tls, open_channel
 from services.common.types import ActionChunk, Observation
@@ -58,14 +60,7 @@ def normalize_target(target: str) -> str:
 
 def channel_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple[str, Any]]:
     """Channel options: round-robin across every resolved address, message limits, keepalive."""
-    service_config: dict[str, Any] = {"loadBalancingConfig": [{"round_robin": {}}]}
-    return [
-        ("grpc.service_config", json.dumps(service_config)),
-        ("grpc.max_receive_message_length", max_message_bytes),
-        ("grpc.max_send_message_length", max_message_bytes),
-        ("grpc.keepalive_time_ms", 30_000),
-        ("grpc.enable_retries", 1),
-    ]
+    return balanced_channel_options(max_message_bytes)
 
 
 @dataclass(frozen=True)
@@ -151,6 +146,10 @@ class _Base:
             expected_delay_steps=delay,
         )
 
+    def _call_metadata(self) -> tuple[tuple[str, str], ...]:
+        """The auth token and the call's request id (the bound one, else a fresh one)."""
+        return (*self._metadata, request_id_metadata())
+
     def _should_retry(self, err: grpc.RpcError, attempt: int, deadline: float) -> float | None:
         """Seconds to sleep before retrying, or None to give up."""
         if err.code() not in self.retry.retry_codes or attempt >= self.retry.attempts:  # type: ignore[attr-defined]
@@ -171,11 +170,11 @@ class VlaClient(_Base):
 
     def _call(self, method: Any, request: Any, timeout: float | None) -> Any:
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
-        attempt = 0
+        metadata, attempt = self._call_metadata(), 0
         while True:
             attempt += 1
             try:
-                return method(request, timeout=max(0.0, deadline - time.monotonic()), metadata=self._metadata)
+                return method(request, timeout=max(0.0, deadline - time.monotonic()), metadata=metadata)
             except grpc.RpcError as err:
                 pause = self._should_retry(err, attempt, deadline)
                 if pause is None:
@@ -224,11 +223,11 @@ class AsyncVlaClient(_Base):
 
     async def _call(self, method: Any, request: Any, timeout: float | None) -> Any:
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
-        attempt = 0
+        metadata, attempt = self._call_metadata(), 0
         while True:
             attempt += 1
             try:
-                return await method(request, timeout=max(0.0, deadline - time.monotonic()), metadata=self._metadata)
+                return await method(request, timeout=max(0.0, deadline - time.monotonic()), metadata=metadata)
             except grpc.RpcError as err:
                 pause = self._should_retry(err, attempt, deadline)
                 if pause is None:

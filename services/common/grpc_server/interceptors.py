@@ -1,9 +1,10 @@
 """The interceptors every DexMoDE gRPC server runs: domain errors to status codes, metrics, bearer-token auth.
 
 Servicers raise :mod:`services.common.errors`; :class:`ErrorMappingInterceptor` turns them into
-``context.abort`` with a status code (:func:`status_for`), and counts requests, latency and calls in
-flight. :class:`TokenAuthInterceptor` refuses calls without the configured bearer token; health
-probes are exempt.
+``context.abort`` with a status code (:func:`status_for`), counts requests, latency and calls in
+flight, answers requests whose bytes do not parse with INVALID_ARGUMENT (:mod:`.undecodable`), and binds
+the call's ``x-request-id`` (received, else fresh) for its logs and echoes it in the trailing metadata.
+:class:`TokenAuthInterceptor` refuses calls without the configured bearer token; health probes are exempt.
 """
 
 from __future__ import annotations
@@ -28,6 +29,14 @@ from services.common.errors import (
     UnavailableError,
     ValidationError,
 )
+from services.common.grpc_server.undecodable import (
+    UndecodableLog,
+    UndecodableRequest,
+    checked,
+    checked_stream,
+    guard,
+)
+from services.common.net import REQUEST_ID_KEY, request_id_from, request_id_scope
 
 log = logging.getLogger(__name__)
 
@@ -76,9 +85,16 @@ def _wrap_handler(
     handler: grpc.RpcMethodHandler,
     wrap_unary: Callable[[Behavior], Behavior],
     wrap_stream: Callable[[Behavior], Behavior],
+    request_deserializer: Callable[[bytes], Any] | None = None,
 ) -> grpc.RpcMethodHandler:
-    """Rebuild ``handler`` with its behavior wrapped; unary responses use ``wrap_unary``, streams ``wrap_stream``."""
-    kw = {"request_deserializer": handler.request_deserializer, "response_serializer": handler.response_serializer}
+    """Rebuild ``handler`` with its behavior wrapped; unary responses use ``wrap_unary``, streams ``wrap_stream``.
+
+    ``request_deserializer`` replaces the handler's own when given.
+    """
+    kw = {
+        "request_deserializer": request_deserializer or handler.request_deserializer,
+        "response_serializer": handler.response_serializer,
+    }
     if handler.unary_unary:
         return grpc.unary_unary_rpc_method_handler(wrap_unary(handler.unary_unary), **kw)
     if handler.stream_unary:
@@ -93,10 +109,15 @@ class ErrorMappingInterceptor(grpc.aio.ServerInterceptor):
 
     Servicers raise :mod:`services.common.errors`; this turns them into ``context.abort`` with the
     error's message (which names the field). Unknown exceptions become INTERNAL, traceback logged.
+    A request whose bytes do not parse is INVALID_ARGUMENT, counted in :attr:`undecodable`.
+
+    Args:
+        undecodable_log_period_s: at most one WARNING about undecodable requests per this many seconds.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, undecodable_log_period_s: float = 10.0) -> None:
         self.in_flight = 0
+        self.undecodable = UndecodableLog(undecodable_log_period_s)
         self._idle = asyncio.Event()
         self._idle.set()
 
@@ -119,15 +140,18 @@ class ErrorMappingInterceptor(grpc.aio.ServerInterceptor):
         if self.in_flight == 0:
             self._idle.set()
         RPC_IN_FLIGHT.dec()
-        RPC_LATENCY.labels(method).observe(time.perf_counter() - t0)
+        seconds = time.perf_counter() - t0
+        log.debug("%s -> %s", method, code.name, extra={"method": method, "code": code.name, "ms": 1e3 * seconds})
+        RPC_LATENCY.labels(method).observe(seconds)
         RPC_REQUESTS.labels(method, code.name).inc()
         if code != grpc.StatusCode.OK:
             RPC_ERRORS.labels(method, code.name).inc()
 
-    @staticmethod
-    def _log(method: str, exc: BaseException) -> grpc.StatusCode:
+    def _log(self, method: str, exc: BaseException) -> grpc.StatusCode:
         code, details = status_for(exc)
-        if code == grpc.StatusCode.INTERNAL:
+        if isinstance(exc, UndecodableRequest):
+            self.undecodable.record(method, exc)  # a flood of garbage must not flood the log
+        elif code == grpc.StatusCode.INTERNAL:
             log.error("unhandled error in %s\n%s", method, "".join(traceback.format_exception(exc)))
         else:
             log.info("%s -> %s: %s", method, code.name, details)
@@ -145,56 +169,102 @@ class ErrorMappingInterceptor(grpc.aio.ServerInterceptor):
     ) -> grpc.RpcMethodHandler:
         handler = await continuation(handler_call_details)
         method = handler_call_details.method
-        if handler is None or method.startswith(_NOT_DRAINED):
-            return handler  # health Watch and reflection streams live as long as the client; never drain them
+        if handler is None:
+            return handler
+        if method.startswith(_NOT_DRAINED):
+            return self._guarded(handler, method)  # health Watch and reflection streams live as long as the client
+        request_id = request_id_from(handler_call_details.invocation_metadata)
+        check = checked_stream if handler.request_streaming else checked
 
         def wrap_unary(behavior: Behavior) -> Behavior:
             async def wrapped(request: Any, context: grpc.aio.ServicerContext) -> Any:
                 t0, code = self._enter(), grpc.StatusCode.OK
-                try:
-                    response = await behavior(request, context)
-                    code = self._code_of(context)
-                    return response
-                except grpc.aio.AbortError:
-                    code = self._code_of(context)
-                    raise
-                except asyncio.CancelledError:
-                    code = grpc.StatusCode.CANCELLED
-                    raise
-                except Exception as exc:
-                    code = self._log(method, exc)
-                    await context.abort(code, status_for(exc)[1])
-                finally:
-                    self._exit(method, code, t0)
+                with request_id_scope(request_id) as rid:
+                    context.set_trailing_metadata(((REQUEST_ID_KEY, rid),))
+                    try:
+                        response = await behavior(check(request), context)
+                        code = self._code_of(context)
+                        return response
+                    except grpc.aio.AbortError:
+                        code = self._code_of(context)
+                        raise
+                    except asyncio.CancelledError:
+                        code = grpc.StatusCode.CANCELLED
+                        raise
+                    except Exception as exc:
+                        code = self._log(method, exc)
+                        await context.abort(code, status_for(exc)[1])
+                    finally:
+                        self._exit(method, code, t0)
 
             return wrapped
 
         def wrap_stream(behavior: Behavior) -> Behavior:
             async def wrapped(request: Any, context: grpc.aio.ServicerContext) -> AsyncIterator[Any]:
                 t0, code = self._enter(), grpc.StatusCode.OK
-                try:
-                    result = behavior(request, context)
-                    if inspect.isasyncgen(result):
-                        async for item in result:
-                            yield item
-                    else:
-                        await result
-                    code = self._code_of(context)
-                except grpc.aio.AbortError:
-                    code = self._code_of(context)
-                    raise
-                except (asyncio.CancelledError, GeneratorExit):
-                    code = grpc.StatusCode.CANCELLED
-                    raise
-                except Exception as exc:
-                    code = self._log(method, exc)
-                    await context.abort(code, status_for(exc)[1])
-                finally:
-                    self._exit(method, code, t0)
+                with request_id_scope(request_id) as rid:
+                    context.set_trailing_metadata(((REQUEST_ID_KEY, rid),))
+                    try:
+                        result = behavior(check(request), context)
+                        if inspect.isasyncgen(result):
+                            async for item in result:
+                                yield item
+                        else:
+                            await result  # a behavior that writes with context.write
+                        code = self._code_of(context)
+                    except grpc.aio.AbortError:
+                        code = self._code_of(context)
+                        raise
+                    except (asyncio.CancelledError, GeneratorExit):
+                        code = grpc.StatusCode.CANCELLED
+                        raise
+                    except Exception as exc:
+                        code = self._log(method, exc)
+                        await context.abort(code, status_for(exc)[1])
+                    finally:
+                        self._exit(method, code, t0)
 
             return wrapped
 
-        return _wrap_handler(handler, wrap_unary, wrap_stream)
+        return _wrap_handler(handler, wrap_unary, wrap_stream, guard(handler.request_deserializer))
+
+    def _guarded(self, handler: grpc.RpcMethodHandler, method: str) -> grpc.RpcMethodHandler:
+        """``handler`` with undecodable requests answered INVALID_ARGUMENT, and nothing else changed."""
+        check = checked_stream if handler.request_streaming else checked
+
+        async def refuse(context: grpc.aio.ServicerContext, exc: UndecodableRequest) -> None:
+            self.undecodable.record(method, exc)
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))
+
+        def wrap_unary(behavior: Behavior) -> Behavior:
+            async def wrapped(request: Any, context: grpc.aio.ServicerContext) -> Any:
+                try:
+                    return await behavior(check(request), context)
+                except UndecodableRequest as exc:
+                    await refuse(context, exc)
+
+            return wrapped
+
+        def wrap_stream(behavior: Behavior) -> Behavior:
+            async def wrapped(request: Any, context: grpc.aio.ServicerContext) -> AsyncIterator[Any]:
+                try:
+                    async for item in _responses(behavior(check(request), context)):
+                        yield item
+                except UndecodableRequest as exc:
+                    await refuse(context, exc)
+
+            return wrapped
+
+        return _wrap_handler(handler, wrap_unary, wrap_stream, guard(handler.request_deserializer))
+
+
+async def _responses(result: Any) -> AsyncIterator[Any]:
+    """The items of a streaming behavior: an async generator's, or none when it writes with ``context.write``."""
+    if inspect.isasyncgen(result):
+        async for item in result:
+            yield item
+    else:
+        await result
 
 
 class TokenAuthInterceptor(grpc.aio.ServerInterceptor):

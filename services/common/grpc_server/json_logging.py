@@ -1,4 +1,9 @@
-"""Structured logs: one JSON object per line, with any ``extra={...}`` fields of the record."""
+"""Structured logs: one JSON object per line, with any ``extra={...}`` fields of the record.
+
+Every DexMoDE service logs this way when ``DEXMODE_LOG_FORMAT=json``: the keys ``ts``, ``level``,
+``service``, ``logger``, ``msg``, then the record's extras, and ``request_id`` while a call's id is bound
+(:func:`services.common.net.request_id_scope`; the gRPC servers bind the received ``x-request-id``).
+"""
 
 from __future__ import annotations
 
@@ -7,11 +12,13 @@ import logging
 import sys
 from typing import Any
 
+from services.common.net import current_request_id
+
 _STD_ATTRS = set(vars(logging.LogRecord("", 0, "", 0, "", None, None))) | {"message", "asctime"}
 
 
 class JsonFormatter(logging.Formatter):
-    """One JSON object per line: ts, level, logger, msg, service, and any ``extra={...}`` fields."""
+    """One JSON object per line: ts, level, service, logger, msg, any ``extra={...}`` fields, the request id."""
 
     def __init__(self, service: str = "") -> None:
         super().__init__()
@@ -21,14 +28,16 @@ class JsonFormatter(logging.Formatter):
         out: dict[str, Any] = {
             "ts": round(record.created, 6),
             "level": record.levelname.lower(),
+            "service": self.service,
             "logger": record.name,
             "msg": record.getMessage(),
         }
-        if self.service:
-            out["service"] = self.service
         for key, value in vars(record).items():
             if key not in _STD_ATTRS and not key.startswith("_"):
                 out[key] = value
+        request_id = current_request_id()  # formatted on the logging thread, inside the call that logged
+        if request_id is not None:
+            out.setdefault("request_id", request_id)
         if record.exc_info:
             out["exc"] = self.formatException(record.exc_info)
         return json.dumps(out, default=str)

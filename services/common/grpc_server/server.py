@@ -44,6 +44,14 @@ class ServerOptions:
         grace_s: how long ``stop`` lets in-flight calls finish.
         drain_s: pause after turning NOT_SERVING so load balancers stop routing before new calls are refused.
         metrics_port: Prometheus HTTP port; None disables, 0 picks a free one.
+        max_connection_age_s: after this long (±10 % jitter) the server asks a client to reconnect (HTTP/2
+            GOAWAY), so clients balancing over ``dns:///`` re-resolve and replicas added later get traffic;
+            None never asks.
+        max_connection_age_grace_s: how long calls still open on an aged connection may go on before it is
+            closed under them; None lets them finish, however long (streams such as ``Control`` or ``Teleop``
+            are never cut: only new calls move).
+        undecodable_log_period_s: requests whose bytes do not parse are answered INVALID_ARGUMENT and
+            logged as one WARNING per this many seconds, with their count.
     """
 
     host: str = "0.0.0.0"
@@ -53,6 +61,22 @@ class ServerOptions:
     grace_s: float = 10.0
     drain_s: float = 0.0
     metrics_port: int | None = None
+    max_connection_age_s: float | None = 30.0
+    max_connection_age_grace_s: float | None = None
+    undecodable_log_period_s: float = 10.0
+
+    def channel_args(self) -> list[tuple[str, int]]:
+        """The ``grpc.aio.server`` options these settings stand for."""
+        args = [
+            ("grpc.max_receive_message_length", self.max_message_bytes),
+            ("grpc.max_send_message_length", self.max_message_bytes),
+            ("grpc.so_reuseport", 0),
+        ]
+        if self.max_connection_age_s is not None:
+            args.append(("grpc.max_connection_age_ms", max(1, round(1e3 * self.max_connection_age_s))))
+            if self.max_connection_age_grace_s is not None:
+                args.append(("grpc.max_connection_age_grace_ms", max(0, round(1e3 * self.max_connection_age_grace_s))))
+        return args
 
 
 class GrpcServer:
@@ -64,20 +88,13 @@ class GrpcServer:
 
     def __init__(self, options: ServerOptions, extra_interceptors: Iterable[grpc.aio.ServerInterceptor] = ()) -> None:
         self.options = options
-        self.errors = ErrorMappingInterceptor()
+        self.errors = ErrorMappingInterceptor(options.undecodable_log_period_s)
         interceptors: list[grpc.aio.ServerInterceptor] = []
         if options.token:
             interceptors.append(TokenAuthInterceptor(options.token))
         interceptors.append(self.errors)
         interceptors.extend(extra_interceptors)
-        self.server = grpc.aio.server(
-            interceptors=interceptors,
-            options=[
-                ("grpc.max_receive_message_length", options.max_message_bytes),
-                ("grpc.max_send_message_length", options.max_message_bytes),
-                ("grpc.so_reuseport", 0),
-            ],
-        )
+        self.server = grpc.aio.server(interceptors=interceptors, options=options.channel_args())
         self.health = HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         self.port = 0
