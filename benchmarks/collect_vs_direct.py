@@ -7,7 +7,9 @@ gateway in teleop mode on the lockstep sim -> Redis; the stack started from the 
 sent, so IMCopilot takes the hand where the expert asks for it) and, on the same seeds, the expert rolled out
 directly in the sim (``sim.tasks.rollout.run_expert``: no gateway, no safety layer, pedals ignored, so its own
 fingers keep the hand). With ``--no-copilot`` collection also keeps the expert's fingers: then the two differ only
-by the path. Prints success rates and mean progress side by side, and the collection's wall time per episode.
+by the path. ``--no-feedback`` withholds the robot from the virtual operator after the start (it acts on the
+world it predicts): the data-collection side of the paper's claim that operators need feedback. Prints success
+rates and mean progress side by side, and the collection's wall time per episode.
 """
 
 from __future__ import annotations
@@ -32,10 +34,10 @@ def direct(task: str, seeds: list[int]) -> dict[str, float]:
     return {"success_rate": sum(r.success for r in results) / n, "progress_mean": sum(r.progress for r in results) / n}
 
 
-def collect(task: str, episodes: int, seed: int, copilot: bool, out: Path) -> dict:
-    flag = "--copilot" if copilot else "--no-copilot"
+def collect(task: str, episodes: int, seed: int, copilot: bool, feedback: bool, out: Path) -> dict:
+    flags = ["--copilot" if copilot else "--no-copilot", "--feedback" if feedback else "--no-feedback"]
     cmd = [sys.executable, "-m", "dexmode.cli", "collect", "--task", task, "--episodes", str(episodes),
-           "--seed", str(seed), "--json", "--out", str(out / task), flag]  # fmt: skip
+           "--seed", str(seed), "--json", "--out", str(out / task), *flags]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         raise SystemExit(f"collect {task} failed: {done.stderr.strip().splitlines()[-1:]}")
@@ -48,6 +50,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-copilot", action="store_true", help="collection keeps the expert's own fingers")
+    parser.add_argument("--no-feedback", action="store_true", help="the virtual operator acts open loop")
     parser.add_argument("--out", type=Path, default=Path("out/bench/collect"))
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
@@ -55,11 +58,12 @@ def main() -> None:
     rows = []
     for task in args.tasks:
         t0 = time.perf_counter()
-        got = collect(task, args.episodes, args.seed, not args.no_copilot, args.out)
+        got = collect(task, args.episodes, args.seed, not args.no_copilot, not args.no_feedback, args.out)
         wall = time.perf_counter() - t0
         progress = sum(e["progress"] for e in got["episodes"]) / len(got["episodes"])
         ref = direct(task, seeds)
         rows.append({"task": task, "episodes": args.episodes, "copilot": not args.no_copilot,
+                     "feedback": not args.no_feedback,
                      "path_success_rate": got["success_rate"], "path_progress_mean": round(progress, 4),
                      "direct_success_rate": ref["success_rate"], "direct_progress_mean": round(ref["progress_mean"], 4),
                      "collect_wall_s_per_episode": round(wall / args.episodes, 1),

@@ -117,14 +117,23 @@ class VirtualOperator:
         self._connection.__exit__(None, None, None)
 
 
-def collect_episode(gateway: Any, operator: VirtualOperator, task: str, seed: int, copilot: bool = True) -> Collected:
+def collect_episode(
+    gateway: Any, operator: VirtualOperator, task: str, seed: int, copilot: bool = True, feedback: bool = True
+) -> Collected:
     """One teleop episode of ``task`` from ``seed``, driven by the expert through the teleop gateway.
 
-    ``copilot`` False keeps the pedals released (the expert's fingers instead of IMCopilot's).
+    ``copilot`` False keeps the pedals released (the expert's fingers instead of IMCopilot's). ``feedback`` False
+    withholds the robot from the operator after the start: its shadow advances on its own commands (the expert
+    acts on the world it predicts, as an operator without video, force or tactile feedback would), and it ends the
+    episode when it believes the task done.
     """
+    import numpy as np
+
     from services.common.tasks import task_info
     from services.robot_gateway.backends.mujoco import restore_state
     from sim.tasks import make_task
+    from sim.tasks.base import joint_targets
+    from sim.tasks.rollout import substeps
 
     info = task_info(task)
     shadow = make_task(task)
@@ -140,12 +149,18 @@ def collect_episode(gateway: Any, operator: VirtualOperator, task: str, seed: in
     try:
         fb = operator.feedback(eid, step=-1)
         restore_state(model, data, fb["sim_state"])  # the episode's initial state
+        targets, k = np.array(data.ctrl[: emb.STATE_DIM], dtype=np.float32), substeps(shadow)
         step = 0
         while step < info.max_steps and (done_at is None or step < done_at + settle):
             state = shadow.sim.state()
-            seq = operator.send(expert.act(state, step), float(state.time), copilot)
+            command = expert.act(state, step)
+            seq = operator.send(command, float(state.time), copilot)
             fb = operator.feedback(eid, step=step, acked=seq)
-            restore_state(model, data, fb["sim_state"])  # the scene after the tick that obeyed the command
+            if feedback:
+                restore_state(model, data, fb["sim_state"])  # the scene after the tick that obeyed the command
+            else:
+                targets = joint_targets(targets, command)
+                shadow.sim.step(targets, k)  # the world the operator predicts
             shadow.update()
             step = int(fb["step"]) + 1  # the robot's tick count (a held tick would show here)
             if done_at is None and shadow.success():
@@ -162,7 +177,7 @@ def collect_episode(gateway: Any, operator: VirtualOperator, task: str, seed: in
 
 def run_collect(
     task: str, episodes: int, seed: int, gateway_url: str | None, teleop_url: str | None, log_dir: Path,
-    progress_bar: bool = True, copilot: bool = True,
+    progress_bar: bool = True, copilot: bool = True, feedback: bool = True,
 ) -> dict[str, Any]:  # fmt: skip
     """Collect ``episodes`` from ``seed`` on; start the services from the compose file unless both URLs are given."""
     from tqdm import tqdm
@@ -195,7 +210,7 @@ def run_collect(
             operator = VirtualOperator(teleop_url, (limits["lower"], limits["upper"]))
             try:
                 results = [
-                    collect_episode(gw, operator, task, s, copilot)
+                    collect_episode(gw, operator, task, s, copilot, feedback)
                     for s in tqdm(
                         range(seed, seed + episodes), desc=f"collect {task}", unit="episode", disable=not progress_bar
                     )  # fmt: skip
@@ -209,6 +224,7 @@ def run_collect(
     return {
         "task": task,
         "copilot": copilot,
+        "feedback": feedback,
         "episodes": [{k: v for k, v in asdict(r).items()} for r in results],
         "success_rate": round(sum(r.success for r in results) / n, 4),
         "wall_s": round(time.perf_counter() - t0, 2),
@@ -230,6 +246,7 @@ def _command() -> Any:
         gateway: str = typer.Option(None, help="a running robot gateway's REST URL (with --teleop)"),
         teleop: str = typer.Option(None, help="a running teleop gateway's URL, e.g. http://127.0.0.1:8090"),
         copilot: bool = typer.Option(True, help="send the expert's pedal presses (IMCopilot takes the hand)"),
+        feedback: bool = typer.Option(True, help="the operator sees the robot; --no-feedback: open loop after start"),
         as_json: bool = typer.Option(False, "--json"),
         out: Path = typer.Option(Path("out/collect"), help="where the services' logs go"),
     ) -> None:
@@ -239,7 +256,7 @@ def _command() -> Any:
 
         try:
             task_info(task)
-            report = run_collect(task, episodes, seed, gateway, teleop, out / "logs", True, copilot)  # bar: stderr
+            report = run_collect(task, episodes, seed, gateway, teleop, out / "logs", True, copilot, feedback)
         except (DexmodeError, LaunchError, OSError) as exc:
             typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
             raise typer.Exit(1) from None
