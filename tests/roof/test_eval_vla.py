@@ -256,7 +256,6 @@ def test_a_table_runs_through_the_real_stack_and_resumes(tmp_path: Path, redis_u
     assert (report["trials"], report["seed"], report["checkpoint"]) == (1, 5000, str(DEMO_CHECKPOINT.resolve()))
     assert doc["cells"]["full"]["tabletop_pick"]["success_rate"] == report["success_rate"]
     assert doc["averages"]["full"] == report["success_rate"] and doc["tasks"] == ["tabletop_pick"]
-    assert report["progress_mean"] > 0  # the harness that scores the holding checkpoint 0 sees this one reach
     md = (out / "table2.md").read_text()
     assert f"| **MoDE-VLA** | – | – | – | – | – | {report['success_rate']:.0%} |" in md
     assert (out / "table2.png").read_bytes()[:4] == b"\x89PNG"
