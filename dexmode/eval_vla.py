@@ -21,6 +21,10 @@ from typing import Any
 
 from services.common.errors import ValidationError
 
+LATENCY_TICKS = 5
+"""In lockstep, each chunk lands this many ticks (100 ms) after its observation, whatever the machine's load: a
+measured latency made the same seed give different trajectories from run to run."""
+
 DEFAULT_SEED = 5000
 """Evaluation seeds start here, far from collection's (the demo checkpoint was trained on 1000..1039)."""
 
@@ -129,7 +133,8 @@ def evaluate(
     os.environ.setdefault("MUJOCO_GL", "egl")
     launcher = Launcher(only=["robot_gateway"], log_dir=log_dir)
     launcher.env.update(VLA_CHECKPOINT=str(checkpoint.resolve()), ROBOT_SCENE=task_info(task).scene)
-    launcher.env.update(DEXMODE_ROBOT_CLOCK="lockstep")  # deterministic: inference latency counted in ticks
+    # deterministic: lockstep, and every chunk placed a fixed number of ticks after its observation
+    launcher.env.update(DEXMODE_ROBOT_CLOCK="lockstep", DEXMODE_ROBOT_LOCKSTEP_LATENCY_TICKS=str(LATENCY_TICKS))
     launcher.start()
     try:
         with RobotGatewayClient("http://127.0.0.1:8080", None) as gw:
