@@ -40,7 +40,8 @@ def main() -> None:
     scaled = wall * BUDGET_TRIALS / args.trials
     out = {"task": args.task, "trials": args.trials, "wall_s": round(wall, 1),
            "s_per_trial": round(wall / args.trials, 1), "success_rate": report["success_rate"],
-           "budget_s_for_20": BUDGET_S, "projected_s_for_20": round(scaled, 1), "within_budget": scaled <= BUDGET_S}  # fmt: skip
+           "budget_s_for_20": BUDGET_S, "projected_s_for_20": round(scaled, 1),
+           "within_budget": scaled <= BUDGET_S}  # fmt: skip
     if args.json:
         print(json.dumps(out, indent=2))
     else:
