@@ -145,6 +145,35 @@ def test_bad_input_is_invalid_argument_on_act_and_control(server: LoopbackServer
         assert err.value.details()  # names the field
 
 
+def test_undecodable_bytes_are_invalid_argument_on_act_and_control(server: LoopbackServer) -> None:
+    """Bytes that are no HandObservation: INVALID_ARGUMENT (not UNKNOWN), also mid-stream after a good message."""
+    garbage = b"\xff\xff\xff\xff"
+    with grpc.insecure_channel(server.target) as ch:
+        with pytest.raises(grpc.RpcError) as err:
+            ch.unary_unary("/dexmode.v1.CopilotService/Act")(garbage, timeout=5)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "do not parse" in err.value.details()
+        control = ch.stream_stream("/dexmode.v1.CopilotService/Control")
+        with pytest.raises(grpc.RpcError) as err:
+            list(control(iter([_raw_obs().SerializeToString(), garbage]), timeout=5))
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    with CopilotClient(server.target) as client:  # and the server goes on serving
+        assert client.act(hand_obs(1)).checkpoint_id == "rotate-test0"
+
+
+def test_a_control_stream_keeps_one_request_id(server: LoopbackServer) -> None:
+    with grpc.insecure_channel(server.target) as ch:
+        call = copilot_pb2_grpc.CopilotServiceStub(ch).Control(
+            iter([_raw_obs(), _raw_obs()]), metadata=(("x-request-id", "hand-right-1"),), timeout=5
+        )
+        assert len(list(call)) == 2
+        assert dict(call.trailing_metadata())["x-request-id"] == "hand-right-1"
+    with CopilotClient(server.target) as client, client.control(request_id="hand-left-2") as hand:
+        hand.step(hand_obs(1))
+        assert hand.request_id == "hand-left-2"
+        with client.control() as fresh:
+            assert len(fresh.request_id) == 16 and fresh.request_id != hand.request_id
+
+
 def test_client_maps_invalid_argument(client: CopilotClient) -> None:
     with pytest.raises(ValidationError, match="skill"):
         client.act(hand_obs(1, skill="juggle"))

@@ -2,8 +2,10 @@
 
 One place for: the ``grpc.aio`` server with ``grpc.health.v1`` and reflection, the mapping
 of domain errors to status codes (one interceptor), optional bearer-token auth, request
-metrics, message-size limits, SIGTERM/SIGINT → NOT_SERVING → drain → ``stop(grace)``,
-the Prometheus HTTP port and structured JSON logs.
+metrics, message-size limits, a connection-age cap (so ``dns:///`` clients find new replicas),
+INVALID_ARGUMENT for request bytes that do not parse, the ``x-request-id`` of each call in its
+logs and trailing metadata, SIGTERM/SIGINT → NOT_SERVING → drain → ``stop(grace)``, the
+Prometheus HTTP port and structured JSON logs.
 
     server = GrpcServer(ServerOptions(port=50051, token=os.environ.get("DEXMODE_VLA_TOKEN")))
     vla_pb2_grpc.add_VlaServiceServicer_to_server(servicer, server.server)
@@ -12,8 +14,9 @@ the Prometheus HTTP port and structured JSON logs.
     server.install_signal_handlers()
     await server.wait_for_termination()
 
-Modules: ``interceptors`` (error mapping, metrics, auth), ``server`` (``ServerOptions``,
-``GrpcServer``), ``json_logging`` (``JsonFormatter``, ``configure_json_logging``).
+Modules: ``interceptors`` (error mapping, metrics, auth, request ids), ``undecodable`` (requests
+that do not parse), ``server`` (``ServerOptions``, ``GrpcServer``), ``json_logging``
+(``JsonFormatter``, ``configure_json_logging``).
 """
 
 from services.common.grpc_server.interceptors import (

@@ -4,6 +4,10 @@
 - each binary frame from the client is one observation dict; the answer is
   ``{"actions": float32 [H, 64], "server_timing": {"infer_ms", "queue_ms", "total_ms", "batch_size",
   "prev_total_ms"}}``;
+- a control frame ``{"__ctrl__": "episode_start" | "episode_end", ...}`` (newer openpi clients send them between
+  observations) is answered with one binary frame ``{"__ctrl__": kind, "ok": True}`` and runs no inference: openpi's
+  client expects exactly one reply per frame it sends, and upstream openpi defines no reply of its own. Its other
+  scalar fields are logged; an unknown kind is bad input;
 - an error is one text frame (the message) followed by a close (1008 for bad input, 1011 otherwise);
 - ``GET /healthz`` answers 200 once the engine is warm, 503 before;
 - with a token set, the handshake needs ``Authorization: Api-Key <token>`` (what openpi's client sends
@@ -162,9 +166,9 @@ class OpenpiServer:
         if kind not in CTRL_KINDS:
             raise DecodeError(CTRL_KEY, f"expected one of {list(CTRL_KINDS)}, got {kind!r}")
         fields = {
-            k.strip("_"): v for k, v in frame.items() if k != CTRL_KEY and isinstance(v, str | int | float | bool)
+            str(k).strip("_"): v for k, v in frame.items() if k != CTRL_KEY and isinstance(v, str | int | float | bool)
         }
-        log.info("openpi %s", kind, extra=fields)
+        log.info("openpi %s", kind, extra={"ctrl": fields})  # nested: a client's "__msg__" must not clash with logging
         OPENPI_REQUESTS.labels(str(kind)).inc()
         return {"__ctrl__": kind, "ok": True}
 
