@@ -80,7 +80,7 @@ class ControlLoop:
             self.scheduler = ChunkScheduler(
                 deps.infer, spec.chunk_threshold, self.dt, lockstep=clock.mode == "lockstep",
                 fixed_latency_ticks=clock.lockstep_latency_ticks or cfg.lockstep_latency_ticks,
-                real_time_chunking=spec.real_time_chunking,
+                real_time_chunking=spec.real_time_chunking, episode_id=episode_id,
             )  # fmt: skip
         self.pacer = Pacer(self.dt, paced=clock.mode != "lockstep", warm=self._warm_caches)
         self.stats = LoopStats(deps.totals)

@@ -95,7 +95,9 @@ def serve(
         gw = build_gateway(cfg, options)
         teleop = start_grpc(gw.core, grpc_port, host, token=cfg.token, grace_s=grace_s)
         log.info("robot gateway %s: REST :%d, gRPC :%d, backend %s", cfg.robot_id, port, teleop.port, cfg.backend)
-        uvicorn.run(create_app(gw.core, cfg.token), host=host, port=port, log_level="warning", access_log=False)
+        json_logs = os.environ.get("DEXMODE_LOG_FORMAT", "") == "json"  # uvicorn's own lines as JSON too
+        uvicorn.run(create_app(gw.core, cfg.token), host=host, port=port, log_level="warning", access_log=False,
+                    **({"log_config": None} if json_logs else {}))  # fmt: skip
     except SystemExit:
         pass
     finally:  # NOT_SERVING, stop the episode (its last tick logged), disconnect, then stop gRPC with grace

@@ -9,7 +9,7 @@ and the stream goes on. The server runs on the HTTP app's event loop (started fr
 from __future__ import annotations
 
 import asyncio
-import contextlib
+import logging
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -23,6 +23,7 @@ from services.teleop_gateway.core import Session, TeleopCore
 from services.teleop_gateway.readings import Hello, parse_message
 
 SERVICE_NAME = "dexmode.v1.TeleopDeviceService"
+log = logging.getLogger(__name__)
 
 
 def message_to_map(msg: teleop_pb2.DeviceMessage) -> dict[str, Any]:
@@ -109,13 +110,18 @@ class DeviceServicer(teleop_pb2_grpc.TeleopDeviceServiceServicer):
             core.disconnect(session)
 
     async def _read(self, requests: AsyncIterator[teleop_pb2.DeviceMessage], session: Session) -> None:
-        with contextlib.suppress(grpc.RpcError, asyncio.CancelledError):
+        try:
             async for msg in requests:
                 try:
                     self.core.reading(session, message_to_map(msg))
                 except DexmodeError as exc:
                     session.outbox.control(self.core.error(session, exc, int(msg.seq)))
-        self.core.disconnect(session)  # the device half-closed or went away: the stream ends
+        except (grpc.RpcError, asyncio.CancelledError):
+            pass
+        except Exception as exc:  # e.g. bytes that do not decode: the device's stream ends, the others go on
+            log.warning("device %s: stream ended: %s", session.hello.device, " ".join(str(exc).split()))
+        finally:
+            self.core.disconnect(session)  # the device half-closed or went away: the stream ends
 
 
 async def start_device_grpc(core: TeleopCore, cfg: TeleopConfig) -> GrpcServer:
