@@ -3,6 +3,8 @@
 # for GPU VLA servers. `dexmode up` runs the same commands as local processes (other services' host names
 # resolve to 127.0.0.1 there, and `redis` is the embedded store when REDIS_URL is unset).
 # Containers need REDIS_PASSWORD (in the environment or .env); tokens are optional (unset: no auth).
+# `docker compose --profile monitoring up` adds Prometheus (:9090) and Grafana (:3000, the DexMoDE dashboard);
+# without the profile they do not run, and `dexmode up` never runs them.
 
 x-common-env: &common-env
   REDIS_URL: ${REDIS_URL:-redis://:${REDIS_PASSWORD:-}@redis:6379/0}
@@ -105,5 +107,45 @@ services:
       timeout: 5s
       retries: 60
 
+  # --- monitoring (profile): deploy/monitoring/ ---------------------------------------------------------
+  prometheus:
+    image: prom/prometheus:v2.55.1
+    profiles: [monitoring]
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus",
+              "--storage.tsdb.retention.time=15d"]
+    volumes: ["./deploy/monitoring/prometheus.yml:/etc/prometheus/prometheus.yml:ro", "prometheus-data:/prometheus"]
+    ports: ["${DEXMODE_BIND:-127.0.0.1}:9090:9090"]
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9090/-/ready"]
+      interval: 5s
+      timeout: 5s
+      retries: 30
+
+  grafana:
+    image: grafana/grafana:11.3.0
+    profiles: [monitoring]
+    environment:
+      # anyone who reaches the port may view (the host's loopback unless DEXMODE_BIND says otherwise)
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
+      # unset: Grafana's admin/admin, which it asks to change at the first login
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:-admin}
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /var/lib/grafana/dashboards/dexmode.json
+    volumes:
+      - ./deploy/monitoring/grafana/datasources.yml:/etc/grafana/provisioning/datasources/dexmode.yml:ro
+      - ./deploy/monitoring/grafana/dashboards.yml:/etc/grafana/provisioning/dashboards/dexmode.yml:ro
+      - ./deploy/monitoring/dashboards:/var/lib/grafana/dashboards:ro
+      - grafana-data:/var/lib/grafana
+    ports: ["${DEXMODE_BIND:-127.0.0.1}:3000:3000"]
+    depends_on:
+      prometheus: { condition: service_healthy }
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:3000/api/health"]
+      interval: 5s
+      timeout: 5s
+      retries: 30
+
 volumes:
   redis-data:
+  prometheus-data:
+  grafana-data:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 import re
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -115,15 +115,27 @@ def _environment(svc: Mapping[str, Any], env: Mapping[str, str], base: Path, str
     return out
 
 
-def load_compose(path: Path = COMPOSE_FILE, env: Mapping[str, str] | None = None) -> dict[str, ServiceSpec]:
+def profiled_services(path: Path = COMPOSE_FILE) -> dict[str, tuple[str, ...]]:
+    """The services that only run under a compose profile (``profiles: [...]``), with their profiles."""
+    doc = yaml.safe_load(path.read_text())
+    return {name: tuple(svc["profiles"]) for name, svc in doc["services"].items() if svc.get("profiles")}
+
+
+def load_compose(
+    path: Path = COMPOSE_FILE, env: Mapping[str, str] | None = None, profiles: Iterable[str] = ()
+) -> dict[str, ServiceSpec]:
     """Parse the compose file into ``ServiceSpec`` s, in file order.
 
-    Interpolation reads ``env`` (default: this process's environment) over the ``.env`` beside the file.
+    Interpolation reads ``env`` (default: this process's environment) over the ``.env`` beside the file. As with
+    ``docker compose``, a service with ``profiles:`` is left out unless one of them is in ``profiles``.
     """
     env = {**read_env_file(path.parent / ".env", required=False), **(os.environ if env is None else env)}
     doc = yaml.safe_load(path.read_text())
+    wanted = set(profiles)
     specs: dict[str, ServiceSpec] = {}
     for name, svc in doc["services"].items():
+        if svc.get("profiles") and wanted.isdisjoint(svc["profiles"]):
+            continue
         cmd = svc.get("command", [])
         if isinstance(cmd, str):
             cmd = cmd.split()

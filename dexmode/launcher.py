@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dexmode.compose import COMPOSE_FILE, ServiceSpec, dependency_order, load_compose, localize
+from dexmode.compose import COMPOSE_FILE, ServiceSpec, dependency_order, load_compose, localize, profiled_services
 
 log = logging.getLogger("dexmode.up")
 
@@ -96,8 +96,16 @@ class Launcher:
         return self.env.get("REDIS_URL")
 
     def start(self, on_healthy: Any = None) -> None:
-        """Start every selected service and wait for its healthcheck; on failure stop what started."""
+        """Start every selected service and wait for its healthcheck; on failure stop what started.
+
+        Services under a compose profile (monitoring: Prometheus, Grafana) are images, not ``dexmode`` commands:
+        they are not started, and asking for one says how to run it.
+        """
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        profiled = profiled_services(self._compose_file or COMPOSE_FILE)
+        for name in self._only or ():
+            if name in profiled:
+                raise LaunchError(f"{name} runs in containers only: docker compose --profile {profiled[name][0]} up")
         names = selection(self._specs(), self._only)
         try:
             for name in names:

@@ -33,7 +33,9 @@ from services.copilot_server.policy import StudentPolicy
 
 STEPS = Counter("dexmode_copilot_steps_total", "Copilot policy steps", ["skill"])
 STEP_SECONDS = Histogram(
-    "dexmode_copilot_step_seconds", "Copilot step time in the core", buckets=(1e-4, 2.5e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2)
+    "dexmode_copilot_step_seconds",
+    "Copilot step time in the core",
+    buckets=(1e-4, 2.5e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2),
 )
 STREAMS = Gauge("dexmode_copilot_active_streams", "Open Control streams")
 

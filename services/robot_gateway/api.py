@@ -161,8 +161,8 @@ def _install_errors(app: FastAPI) -> None:
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         reply = problem(exc.status_code, "HTTP error", str(exc.detail))
         reply.headers.update(exc.headers or {})
-        if exc.status_code == 405:  # RFC 9110: the methods the resource does support
-            reply.headers["Allow"] = _allowed_methods(app, request.scope)
+        if exc.status_code == 405 and (allowed := _allowed_methods(app, request.scope)):
+            reply.headers["Allow"] = allowed  # RFC 9110: every method the resource does support
         return reply
 
 
@@ -190,8 +190,10 @@ def _install_docs(app: FastAPI) -> None:
     @app.get("/redoc", include_in_schema=False)
     def redoc(request: Request) -> HTMLResponse:
         root = request.scope.get("root_path", "").rstrip("/")
-        return get_redoc_html(openapi_url=root + spec, title=f"{app.title} - ReDoc", redoc_favicon_url=root + favicon,
-                              redoc_js_url=f"{root}{DOCS_ASSETS}/redoc.standalone.js", with_google_fonts=False)  # fmt: skip
+        return get_redoc_html(
+            openapi_url=root + spec, title=f"{app.title} - ReDoc", redoc_favicon_url=root + favicon,
+            redoc_js_url=f"{root}{DOCS_ASSETS}/redoc.standalone.js", with_google_fonts=False,
+        )  # fmt: skip
 
 
 OPEN_PATHS = frozenset({"/healthz", "/readyz"})
@@ -223,7 +225,9 @@ def create_app(core: GatewayCore, token: str | None = None) -> FastAPI:
     if token:
         _install_auth(app, token)
 
-    @app.post("/v1/episodes", status_code=201, response_model=EpisodeView, responses=problems(*auth, 400, 409, 422, 503))
+    @app.post(
+        "/v1/episodes", status_code=201, response_model=EpisodeView, responses=problems(*auth, 400, 409, 422, 503)
+    )
     def create_episode(body: EpisodeCreate) -> dict[str, Any]:
         return core.create_episode(body.to_spec())
 

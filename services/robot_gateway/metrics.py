@@ -61,7 +61,7 @@ def _counter(
 ) -> CounterMetricFamily:
     """``name`` + ``_total``; ``value`` is one number, or one per label values (after ``robot``)."""
     c = CounterMetricFamily(PREFIX + name, doc, labels=["robot", *labels])
-    for key, n in (value.items() if isinstance(value, dict) else [((), value)]):
+    for key, n in value.items() if isinstance(value, dict) else [((), value)]:
         c.add_metric([robot, *key], float(n))
     return c
 
