@@ -15,6 +15,7 @@ from types import MappingProxyType
 from typing import Any
 
 from services.common.names import lookup
+from services.common.tasks import PAPER_TASK_LABELS, PAPER_TASKS, task_info
 
 
 @dataclass(frozen=True)
@@ -51,25 +52,14 @@ VARIANTS: Mapping[str, Variant] = MappingProxyType(
 ABLATION_FLAGS = ("no_force", "no_tactile", "no_copilot")
 """The ``ModelConfig`` flags that tell the variants apart."""
 
-PAPER_TASKS: tuple[str, ...] = ("apple_peeling", "tube_rearranging", "gear_assembling", "charger_plugging")
-"""The four tasks of Table II, in its column order."""
-
-TASK_LABELS: Mapping[str, str] = MappingProxyType(
-    {
-        "apple_peeling": "Apple Peeling",
-        "tube_rearranging": "Tube Rearr.",
-        "gear_assembling": "Gear Assem.",
-        "charger_plugging": "Charger Plug.",
-    }
-)
-
-PCR_TASK = "apple_peeling"
-"""The task whose PCR column Table II reports."""
+TASK_LABELS = PAPER_TASK_LABELS
+PCR_TASK = next(t for t in PAPER_TASKS if task_info(t).success == "peel")
+"""The task whose PCR column Table II reports (the one judged by its peel)."""
 
 
 def _paper(peel: float | None, pcr: float, tube: float | None, gear: float | None, charger: float | None,
            average: float | None) -> dict[str, Any]:  # fmt: skip
-    sr = {"apple_peeling": peel, "tube_rearranging": tube, "gear_assembling": gear, "charger_plugging": charger}
+    sr = dict(zip(PAPER_TASKS, (peel, tube, gear, charger), strict=True))  # Table II's column order
     return {"success_rate": sr, "pcr": pcr, "average_success_rate": average}
 
 

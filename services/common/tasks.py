@@ -145,6 +145,12 @@ TASKS: Mapping[str, TaskInfo] = MappingProxyType(
 """Every task, by name."""
 
 TASK_NAMES: tuple[str, ...] = tuple(TASKS)
+PAPER_TASKS: tuple[str, ...] = ("apple_peeling", "tube_rearranging", "gear_assembling", "charger_plugging")
+"""The paper's four tasks, in its Table II's column order."""
+PAPER_TASK_LABELS: Mapping[str, str] = MappingProxyType(
+    dict(zip(PAPER_TASKS, ("Apple Peeling", "Tube Rearr.", "Gear Assem.", "Charger Plug."), strict=True))
+)
+"""Their column headings in Table II."""
 DEMO_TASK = "tabletop_pick"
 """The task ``make demo`` runs."""
 
