@@ -55,7 +55,7 @@ def training_seeds(checkpoint: str | Path) -> set[int] | None:
         except (ValueError, SyntaxError):
             return None
     args = training.get("args", {}) if isinstance(training, dict) else {}
-    if "episodes" in args and "seed" in args:  # demo_checkpoint.py collected seeds 1000 + seed + i
+    if "episodes" in args and "seed" in args:  # the first demo trainer collected seeds 1000 + seed + i
         first = 1000 + int(args["seed"])
         return set(range(first, first + int(args["episodes"])))
     return None

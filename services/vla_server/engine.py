@@ -375,7 +375,7 @@ class VlaEngine:
 
         with torch.inference_mode():
             inputs = ModelInputs.from_observations(list(obs), self.tokenizer, self.model.config, self.device)
-            if self.norm is not None:  # the units the model was trained in (training/demo_checkpoint.py)
+            if self.norm is not None:  # the units the model was trained in (the checkpoint's norm_stats)
                 inputs = dataclasses.replace(inputs, **{k: self._normalize(k, getattr(inputs, k)) for k in _SENSORS})
             noise = torch.stack([self.noise(s) for s in seeds]).to(self.device)
             rtc: dict[str, torch.Tensor] = {}
