@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 from typing import Annotated
 
 import typer
@@ -44,7 +45,14 @@ def serve(
     except DexmodeError as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(1) from None
+    # uvicorn restores the previous handlers and re-raises the signal it caught: make that a clean exit
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, _exit_cleanly)
     log_config = None if json_logs else uvicorn.config.LOGGING_CONFIG  # None: uvicorn's records go to our handler
     uvicorn.run(
         create_app(cfg), host=cfg.host, port=cfg.port, log_level="warning", access_log=False, log_config=log_config
     )
+
+
+def _exit_cleanly(signum: int, frame: object) -> None:
+    raise SystemExit(0)
