@@ -95,9 +95,10 @@ def serve(
         gw = build_gateway(cfg, options)
         teleop = start_grpc(gw.core, grpc_port, host, token=cfg.token, grace_s=grace_s)
         log.info("robot gateway %s: REST :%d, gRPC :%d, backend %s", cfg.robot_id, port, teleop.port, cfg.backend)
-        json_logs = os.environ.get("DEXMODE_LOG_FORMAT", "") == "json"  # uvicorn's own lines as JSON too
+        json_logs = os.environ.get("DEXMODE_LOG_FORMAT", "") == "json"
+        log_config = None if json_logs else uvicorn.config.LOGGING_CONFIG  # None: uvicorn's lines as our JSON too
         uvicorn.run(create_app(gw.core, cfg.token), host=host, port=port, log_level="warning", access_log=False,
-                    **({"log_config": None} if json_logs else {}))  # fmt: skip
+                    log_config=log_config)  # fmt: skip
     except SystemExit:
         pass
     finally:  # NOT_SERVING, stop the episode (its last tick logged), disconnect, then stop gRPC with grace
