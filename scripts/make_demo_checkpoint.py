@@ -1,7 +1,7 @@
 """Remake the demo checkpoint by the user's own pipeline: collect -> export -> train (DESIGN §12-14).
 
     .venv/bin/python scripts/make_demo_checkpoint.py --out out/demo_pipeline [--episodes 48] [--seed 1000] \
-        [--steps 3000] [--install]
+        [--steps 8000] [--install]
 
 1. ``dexmode collect --task tabletop_pick``: the expert as a virtual operator through the teleop gateway and the
    robot gateway (lockstep sim), the three VLA cameras logged at 50 Hz. By default ``--no-copilot``: the expert's
@@ -51,7 +51,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("out/demo_pipeline"))
     parser.add_argument("--episodes", type=int, default=48)
     parser.add_argument("--seed", type=int, default=1000, help="first collection seed (eval uses 5000+)")
-    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--steps", type=int, default=8000)
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--lr", type=float, default=2e-3)
     parser.add_argument("--copilot", action="store_true", help="send the expert's pedal (IMCopilot holds)")
