@@ -15,7 +15,7 @@ import numpy as np
 from services.common import embodiment as emb
 from services.common.codec import decode_images, decode_tensor, encode_images_into, encode_tensor
 from services.common.errors import DecodeError, ValidationError
-from services.common.proto_gen.dexmode.v1 import robot_pb2
+from services.common.proto_gen.dexmode.v1 import robot_pb2, tensor_pb2
 from services.common.skills import DEFAULT_AXIS, DEFAULT_SKILL, SKILL_NAMES
 
 TELEOP_GROUPS: Mapping[str, int] = {"arm": 2 * emb.ARM_DOF, "hand": 2 * emb.HAND_DOF, "body": len(emb.BODY_JOINTS)}
@@ -145,6 +145,8 @@ class Feedback:
         episode_id: the running episode ("" between episodes).
         sim_state: the simulator's full state after the tick (``mjSTATE_INTEGRATION``), float64 little-endian
             bytes, for a virtual operator to mirror; empty for non-sim backends.
+        jpeg: camera name -> the frame's JPEG bytes as they arrived (decoded: from ``from_proto`` only), so a
+            relay can pass them on without decoding and encoding them again.
     """
 
     step: int
@@ -158,6 +160,7 @@ class Feedback:
     images: Mapping[str, np.ndarray] = field(default_factory=dict)
     episode_id: str = ""
     sim_state: bytes = b""
+    jpeg: Mapping[str, bytes] = field(default_factory=dict)
 
     def contacts(self, threshold_n: float = 0.5) -> list[bool]:
         """``[10]`` fingertip in contact (force norm above ``threshold_n``), left thumb..right pinky."""
@@ -176,8 +179,11 @@ class Feedback:
         return msg
 
     @classmethod
-    def from_proto(cls, msg: robot_pb2.RobotFeedback) -> Feedback:
-        """Decode; every failure is a DecodeError naming the field (``contacts`` are recomputed from ``tactile``)."""
+    def from_proto(cls, msg: robot_pb2.RobotFeedback, decode_frames: bool = True) -> Feedback:
+        """Decode; every failure is a DecodeError naming the field (``contacts`` are recomputed from ``tactile``).
+
+        ``decode_frames`` False leaves ``images`` empty and keeps only the frames' JPEG bytes (``jpeg``).
+        """
         if len(msg.hand_sources) != len(emb.SIDES):
             raise DecodeError("hand_sources", f"expected {len(emb.SIDES)} entries, got {len(msg.hand_sources)}")
         if len(msg.sim_state) % 8:
@@ -191,7 +197,8 @@ class Feedback:
             hand_sources=(msg.hand_sources[0], msg.hand_sources[1]),
             acked_seq=int(msg.acked_seq),
             estop=bool(msg.estop),
-            images=decode_images(msg.images, "images"),
+            images=decode_images(msg.images, "images") if decode_frames else {},
             episode_id=msg.episode_id,
             sim_state=bytes(msg.sim_state),
+            jpeg={k: bytes(m.data) for k, m in msg.images.items() if m.encoding == tensor_pb2.Image.JPEG},
         )

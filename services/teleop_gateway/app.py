@@ -20,7 +20,7 @@ from fastapi import FastAPI, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
 
 from services.common.clients.robot import RobotGatewayClient
-from services.common.errors import ConflictError, DexmodeError, UnavailableError
+from services.common.errors import ConflictError, DecodeError, DexmodeError, UnavailableError
 from services.teleop_gateway.config import TeleopConfig
 from services.teleop_gateway.core import Outbox, Session, TeleopCore
 from services.teleop_gateway.link import RobotLink
@@ -28,6 +28,7 @@ from services.teleop_gateway.readings import Hello, decode_frame, encode_frame, 
 
 log = logging.getLogger(__name__)
 STATIC = Path(__file__).with_name("static")
+TEXT_FRAMES = "text frames are not part of the protocol; send msgpack in binary frames"
 VIEW_CAMERAS = ("head_left", "head_right")
 """The stereo pair the VR view shows, by the index its binary frames carry."""
 
@@ -100,7 +101,7 @@ def create_app(cfg: TeleopConfig, robot: RobotGatewayClient | None = None) -> Fa
         return {"status": "ok"}
 
     @app.get("/v1/status")
-    def status(request: Any = None) -> Any:
+    def status() -> Any:
         return state["core"].status() | {"grpc_port": state["grpc_port"]}
 
     @app.get("/metrics", response_class=PlainTextResponse)
@@ -155,7 +156,7 @@ async def device_session(ws: WebSocket, core: TeleopCore) -> None:
             obj: Any = None
             try:
                 if data is None:
-                    raise UnavailableError("text frames are not part of the protocol; send msgpack in binary frames")
+                    raise DecodeError("frame", TEXT_FRAMES)
                 obj = decode_frame(data)
                 core.reading(session, obj)
             except DexmodeError as exc:
@@ -177,10 +178,10 @@ async def _hello(ws: WebSocket, core: TeleopCore) -> Hello | None:
     try:
         data = msg.get("bytes")
         if data is None:
-            raise UnavailableError("text frames are not part of the protocol; send msgpack in binary frames")
+            raise DecodeError("frame", TEXT_FRAMES)
         hello = parse_message(decode_frame(data))
         if not isinstance(hello, Hello):
-            raise UnavailableError("the first message must be a hello")
+            raise DecodeError("type", "the first message must be a hello")
         return hello
     except DexmodeError as exc:
         await ws.send_bytes(encode_frame(core.error(None, exc)))

@@ -22,9 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from services.common.codec import encode_jpeg
 from services.common.errors import ConflictError, DecodeError
-from services.common.teleop import FEEDBACK_JPEG_QUALITY, Feedback, TeleopCommand
+from services.common.teleop import Feedback, TeleopCommand
 from services.teleop_gateway.calibration import calibration_dir, load_for
 from services.teleop_gateway.config import TeleopConfig
 from services.teleop_gateway.haptics import VibroCurve
@@ -131,7 +130,6 @@ class TeleopCore:
         self.calibration_dir = Path(cfg.calibration_dir) if cfg.calibration_dir else calibration_dir()
         self._seq = itertools.count(1)
         self._frames: dict[str, bytes] = {}
-        self._frames_src: object = None
         self._frames_version = 0
         self.last_tick: Tick | None = None
         self.pedals: dict[str, Any] = {"left": False, "right": False}
@@ -161,9 +159,7 @@ class TeleopCore:
                 raise ConflictError(f"station {st.name!r} is operated by {st.operator!r}, not {hello.operator!r}")
         else:
             lower, upper = self.link.limits()
-            cal = (
-                load_for(hello.operator, self.calibration_dir) if hello.operator else load_for("", self.calibration_dir)
-            )
+            cal = load_for(hello.operator, self.calibration_dir)
             rt = Retargeter(cal, lower, upper, neck_neutral=self.cfg.neck_neutral, torso=self.cfg.torso)
             st = self.station = Station(hello.station, hello.operator, rt, cal.source)
         session = Session(hello)
@@ -260,9 +256,8 @@ class TeleopCore:
 
     def _tick(self, fb: Feedback) -> None:
         self.ticks += 1
-        if fb.images and fb.images is not self._frames_src:
-            self._frames = {cam: encode_jpeg(np.asarray(rgb), FEEDBACK_JPEG_QUALITY) for cam, rgb in fb.images.items()}
-            self._frames_src, self._frames_version = fb.images, self._frames_version + 1
+        if fb.jpeg:  # the robot sends frames only when they are new: relay its JPEG bytes as they came
+            self._frames, self._frames_version = dict(fb.jpeg), self._frames_version + 1
         tactile = np.asarray(fb.tactile, dtype=np.float32)
         fields = {
             "type": "feedback", "step": int(fb.step), "t": float(fb.timestamp),

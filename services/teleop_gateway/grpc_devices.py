@@ -15,7 +15,7 @@ from typing import Any
 
 import grpc
 
-from services.common.errors import ConflictError, DexmodeError, UnavailableError
+from services.common.errors import ConflictError, DecodeError, DexmodeError, UnavailableError
 from services.common.grpc_server import GrpcServer, ServerOptions
 from services.common.proto_gen.dexmode.v1 import teleop_pb2, teleop_pb2_grpc
 from services.teleop_gateway.config import TeleopConfig
@@ -86,7 +86,7 @@ class DeviceServicer(teleop_pb2_grpc.TeleopDeviceServiceServicer):
         try:
             hello = parse_message(message_to_map(first))
             if not isinstance(hello, Hello):
-                raise UnavailableError("the first message must be a hello")
+                raise DecodeError("type", "the first message must be a hello")
         except DexmodeError as exc:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, core.error(None, exc)["error"])
             return

@@ -91,7 +91,7 @@ class RobotLink:
     def _pump(self) -> None:
         while self._wanted.is_set():
             try:
-                stream = self.client.teleop()
+                stream = self.client.teleop(decode_images=False)  # frames are relayed as they came
             except DexmodeError as exc:
                 self._set("down", str(exc))
                 self._closed.wait(self.reconnect_s)

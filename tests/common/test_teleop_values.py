@@ -66,6 +66,14 @@ def test_feedback_round_trip_with_and_without_frames() -> None:
     assert np.abs(back.images["head_left"].astype(int) - 128).max() <= 2  # JPEG of a flat frame
     assert not fb.to_proto(with_images=False).images
     assert (back.episode_id, back.sim_state) == ("", b"")  # no episode, not a sim
+    assert back.jpeg == {"head_left": msg.images["head_left"].data}  # the frame's bytes as they came
+
+
+def test_a_relay_keeps_the_frames_jpeg_without_decoding_them() -> None:
+    msg = _feedback({"head_left": np.full((24, 32, 3), 90, np.uint8)}).to_proto()
+    relayed = Feedback.from_proto(msg, decode_frames=False)
+    assert relayed.images == {} and relayed.jpeg == {"head_left": msg.images["head_left"].data}
+    assert relayed.jpeg["head_left"][:2] == b"\xff\xd8"  # a JPEG start-of-image marker
 
 
 def test_feedback_carries_the_episode_and_the_privileged_sim_state() -> None:

@@ -152,9 +152,12 @@ class RobotGatewayClient:
             self._channel = open_channel(self.grpc_target, (), load_tls())
         return robot_pb2_grpc.RobotGatewayServiceStub(self._channel)
 
-    def teleop(self, timeout: float | None = None, buffer: int = 256) -> TeleopStream:
-        """Open one Teleop stream (use as a context manager); ``timeout`` bounds the whole stream's life."""
-        return TeleopStream(self._stub(), self._metadata, timeout, buffer)
+    def teleop(self, timeout: float | None = None, buffer: int = 256, decode_images: bool = True) -> TeleopStream:
+        """Open one Teleop stream (use as a context manager); ``timeout`` bounds the whole stream's life.
+
+        ``decode_images`` False keeps the frames as the JPEG bytes they arrive in (``Feedback.jpeg``).
+        """
+        return TeleopStream(self._stub(), self._metadata, timeout, buffer, decode_images)
 
     def wait_grpc_ready(self, timeout: float = 5.0) -> None:
         """Block until the Teleop channel is connected or raise UnavailableError."""

@@ -44,6 +44,7 @@ class TeleopStream:
         metadata: call metadata (the bearer token, when the gateway asks for one).
         timeout: deadline of the whole stream in seconds (None: none).
         buffer: how many unread feedback messages are kept (the oldest are dropped beyond it).
+        decode_images: decode the camera frames into arrays (False: keep only their JPEG bytes, for a relay).
     """
 
     def __init__(
@@ -52,7 +53,9 @@ class TeleopStream:
         metadata: tuple[tuple[str, str], ...] = (),
         timeout: float | None = None,
         buffer: int = 256,
+        decode_images: bool = True,
     ) -> None:
+        self._decode_images = decode_images
         self._requests: queue.SimpleQueue[object] = queue.SimpleQueue()
         self._cond = threading.Condition()
         self._unread: collections.deque[Feedback] = collections.deque(maxlen=buffer)
@@ -77,7 +80,7 @@ class TeleopStream:
         error: DexmodeError | None = None
         try:
             for msg in self._call:
-                fb = Feedback.from_proto(msg)
+                fb = Feedback.from_proto(msg, self._decode_images)
                 with self._cond:
                     self._unread.append(fb)
                     self._latest, self.received = fb, self.received + 1
