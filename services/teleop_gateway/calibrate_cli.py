@@ -25,8 +25,8 @@ import typer
 from services.common.errors import DexmodeError, ValidationError
 
 if TYPE_CHECKING:
-    from services.teleop_gateway.calibration import Phases
     from services.teleop_gateway.readings import Reading
+    from services.teleop_gateway.solve import Phases
 
 app = typer.Typer(pretty_exceptions_show_locals=False, help="Calibrate an operator's devices.", no_args_is_help=True)
 record_app = typer.Typer(pretty_exceptions_show_locals=False, help="Record a device stream.", no_args_is_help=True)
@@ -55,7 +55,8 @@ def calibrate(
     as_json: Annotated[bool, typer.Option("--json", help="Print the calibration as JSON.")] = False,
 ) -> None:
     """Solve an operator's calibration (arm offset/sign/scale, glove min/max, head neutral) and write it."""
-    from services.teleop_gateway.calibration import Phases, calibration_path, solve
+    from services.teleop_gateway.calibration import calibration_path
+    from services.teleop_gateway.solve import Phases, solve
 
     try:
         if (recording is None) == (listen is None):
@@ -320,7 +321,7 @@ def _listening(listen: str, devices: int, wait_s: float) -> Iterator[DeviceTap]:
 
 def _live(listen: str, devices: int, wait_s: float, phases: Phases) -> list[Reading]:
     """Prompt the operator through the phases while the devices stream; the readings on the tap's clock."""
-    from services.teleop_gateway.calibration import PHASES, REFERENCE_LEFT_ARM
+    from services.teleop_gateway.solve import PHASES, REFERENCE_LEFT_ARM
 
     left = " ".join(f"{q:g}" for q in REFERENCE_LEFT_ARM)
     with _listening(listen, devices, wait_s) as tap:
