@@ -29,7 +29,6 @@ import numpy as np
 
 from services.common import embodiment as emb
 from services.common.tasks import CHARGER_INSERTED_M
-from services.common.teleop import TeleopTargets
 from sim import hand as sim_hand
 from sim.objects import CHARGER
 from sim.scenes import charger as scene
@@ -37,10 +36,10 @@ from sim.scenes.charger import INSERT_AXIS
 from sim.scenes.tabletop import TABLE_TOP
 from sim.simulator import SimState, Simulator
 from sim.tasks import ik
-from sim.tasks.base import Expert, ExpertCommand
+from sim.tasks.base import ExpertCommand
 from sim.tasks.gear_expert import PALM_DOWN, TIP_RADIUS
+from sim.tasks.palm_script import DT, PalmScript
 
-DT = 1.0 / emb.CONTROL_HZ
 GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
 TIP_LOCAL = np.array([0.0, CHARGER.tip_y, CHARGER.prong_z])
 """The midpoint of the two prong tips in the charger's frame, m."""
@@ -91,7 +90,7 @@ class ChargerExpertConfig:
     sag_gain: float = 0.15  # integral gain per tick on the palm position error
 
 
-class ChargerExpert(Expert):
+class ChargerExpert(PalmScript):
     """Plugs the charger of ``sim``'s current episode into the strip.
 
     Attributes:
@@ -172,41 +171,6 @@ class ChargerExpert(Expert):
 
     # --- commanding ----------------------------------------------------------------------------
 
-    def _command(self, goal: np.ndarray, integrate: np.ndarray | bool = True) -> ExpertCommand:
-        """Targets that bring the palm site to ``goal``; ``integrate`` masks the axes whose sag is integrated."""
-        self._goal = goal.copy()
-        self._bias += self.cfg.sag_gain * np.asarray(integrate, dtype=float) * (goal - self.palm())
-        pg = ik.PalmGoal(goal + self._bias, tuple(self._rot[:, 0]), tuple(self._rot[:, 2]))
-        self._q = ik.solve_palm(self.sim, "right", self._q, pg, ik.IKConfig(iters=12))
-        q = self.sim.data.ctrl[: emb.STATE_DIM].copy()
-        q[self._idx] = self._q
-        q[emb.RIGHT_HAND] = self._hand
-        return ExpertCommand(TeleopTargets(arm=q[emb.ARM], hand=q[emb.HAND], body=q[emb.BODY]))
-
-    def _move(
-        self, goal: np.ndarray, speed: float | None = None, settle: int = 10, rot: np.ndarray | None = None
-    ) -> Iterator[ExpertCommand]:
-        """A straight palm path from where it is now to ``goal``, then ``settle`` ticks there.
-
-        ``rot`` (default: the current goal frame) is the palm frame to turn to along the way.
-        """
-        start, rot0 = self.palm(), self._rot.copy()
-        turn = np.zeros(3) if rot is None else ik.rotvec(rot @ rot0.T)
-        dist = max(np.linalg.norm(goal - start), 0.05 * np.linalg.norm(turn))  # 0.05 m of path per radian
-        n = max(1, int(dist / ((speed or self.cfg.move_speed) * DT)))
-        for k in range(1, n + 1 + settle):
-            a = min(k / n, 1.0)
-            s = 3 * a * a - 2 * a**3
-            self._rot = ik.rotation(s * turn) @ rot0
-            yield self._command(start + s * (goal - start))
-
-    def _shape(self, goal: np.ndarray, hand: np.ndarray, ticks: int = 30) -> Iterator[ExpertCommand]:
-        """Move the hand's targets linearly to ``hand`` over ``ticks`` while the palm holds ``goal``."""
-        start = self._hand.copy()
-        for k in range(1, ticks + 1):
-            self._hand = start + k / ticks * (hand - start)
-            yield self._command(goal, integrate=False)
-
     # --- the script ----------------------------------------------------------------------------
 
     def _run(self) -> Iterator[ExpertCommand]:
@@ -240,9 +204,9 @@ class ChargerExpert(Expert):
             z0 = self.charger()[0][2]
             yield from self._shape(self.palm(), _pinch(side + self.cfg.preshape), ticks=15)
             pos, rot = self._grasp_pose()
-            yield from self._move(pos + [0, 0, self.cfg.hover], rot=rot)
+            yield from self._move(pos + [0, 0, self.cfg.hover], turn=self._turn_to(rot))
             pos, rot = self._grasp_pose()
-            yield from self._move(pos, speed=0.1, rot=rot)
+            yield from self._move(pos, speed=0.1, turn=self._turn_to(rot))
             yield from self._shape(pos, _pinch(side - self.cfg.squeeze), ticks=40)
             self._grip = self.in_hand()
             self.log.append("lift")
@@ -278,19 +242,20 @@ class ChargerExpert(Expert):
         """Aim from the charger's pose in the hand, then correct the palm goal by the observed tip and prong-axis
         errors (the arm's tracking error and the charger's swing in the pinch) until both are small."""
         goal, rot = self._aim(shift, self.cfg.standoff)
-        yield from self._move(goal, speed=0.03, settle=10, rot=rot)
+        yield from self._move(goal, speed=0.03, settle=10, turn=self._turn_to(rot))
         for _ in range(self.cfg.aim_iters):
             err = self._target(shift, self.cfg.standoff) - self.tips()
             turn = ik.rotvec(self.charger()[1].T)  # world frame: what would turn the charger to the identity
             if np.linalg.norm(err) < self.cfg.aim_tol and np.linalg.norm(turn) < self.cfg.aim_angle:
                 return
-            yield from self._move(self._goal + err, speed=0.03, settle=8, rot=ik.rotation(turn) @ self._rot)
+            step_to = ik.rotation(turn) @ self._rot
+            yield from self._move(self._goal + err, speed=0.03, settle=8, turn=self._turn_to(step_to))
 
     def _insert(self) -> Generator[ExpertCommand, None, str]:
         """Carry the charger before the socket and search for the slots: ``inserted``, ``dropped`` or ``gave_up``."""
         self.log.append("carry")
         goal, rot = self._aim(np.zeros(3), self.cfg.standoff + 0.03)
-        yield from self._move(goal + [0, 0, self.cfg.lift], rot=rot)
+        yield from self._move(goal + [0, 0, self.cfg.lift], turn=self._turn_to(rot))
         self.log.append("insert")
         tries = self.cfg.search_tries if self.cfg.force_guard else 1
         for k in range(tries):
@@ -355,7 +320,7 @@ class ChargerExpert(Expert):
         yield from self._move(self.palm() + [0.0, 0.0, self.cfg.lift], speed=0.1)
         if np.linalg.norm(self.charger()[0] - self.palm()) < 0.08:  # still in the hand: carry it clear first
             over = np.array([*self.cfg.drop_xy, self.charger()[0][2]])
-            yield from self._move(self.palm() + over - self.charger()[0], rot=self._level())
+            yield from self._move(self.palm() + over - self.charger()[0], turn=self._turn_to(self._level()))
             bottom = self.charger()[0][2] - CHARGER.body_half[2] - TABLE_TOP
             yield from self._move(self.palm() - [0.0, 0.0, bottom - 0.003], speed=0.1)
         yield from self._release()

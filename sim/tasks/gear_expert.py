@@ -23,15 +23,14 @@ import mujoco
 import numpy as np
 
 from services.common import embodiment as emb
-from services.common.teleop import TeleopTargets
 from sim import hand as sim_hand
 from sim.objects import get_gear
 from sim.scenes import gears as scene
 from sim.simulator import SimState, Simulator
 from sim.tasks import ik
-from sim.tasks.base import Expert, ExpertCommand
+from sim.tasks.base import ExpertCommand
+from sim.tasks.palm_script import DT, PalmScript
 
-DT = 1.0 / emb.CONTROL_HZ
 GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
 PALM_DOWN = np.diag([1.0, -1.0, -1.0])
 """The palm frame with the fingers along world +x and the palm facing down."""
@@ -67,7 +66,7 @@ class GearExpertConfig:
     sag_gain: float = 0.15  # integral gain per tick on the palm position error
 
 
-class GearExpert(Expert):
+class GearExpert(PalmScript):
     """Assembles the gears of ``sim``'s current episode in ``cfg.order``.
 
     Attributes:
@@ -120,40 +119,6 @@ class GearExpert(Expert):
         return float(self._state.tactile[30:].reshape(5, 6)[:, 2].sum())
 
     # --- commanding ----------------------------------------------------------------------------
-
-    def _command(self, goal: np.ndarray, integrate: np.ndarray | bool = True) -> ExpertCommand:
-        """Targets that bring the palm site to ``goal``; ``integrate`` masks the axes whose sag is integrated."""
-        self._bias += self.cfg.sag_gain * np.asarray(integrate, dtype=float) * (goal - self.palm())
-        palm_goal = ik.PalmGoal(goal + self._bias, tuple(self._rot[:, 0]), tuple(self._rot[:, 2]))
-        self._q = ik.solve_palm(self.sim, "right", self._q, palm_goal, ik.IKConfig(iters=12))
-        q = self.sim.data.ctrl[: emb.STATE_DIM].copy()
-        q[self._idx] = self._q
-        q[emb.RIGHT_HAND] = self._hand
-        return ExpertCommand(TeleopTargets(arm=q[emb.ARM], hand=q[emb.HAND], body=q[emb.BODY]))
-
-    def _move(
-        self, goal: np.ndarray, speed: float | None = None, settle: int = 10, turn: np.ndarray | None = None
-    ) -> Iterator[ExpertCommand]:
-        """A straight palm path from where it is now to ``goal``, then ``settle`` ticks there.
-
-        ``turn`` (a rotation vector, rad, world frame) turns the palm's goal frame by that much along the way.
-        """
-        start, rot0 = self.palm(), self._rot.copy()
-        turn = np.zeros(3) if turn is None else turn
-        dist = max(np.linalg.norm(goal - start), 0.05 * np.linalg.norm(turn))  # 0.05 m of path per radian
-        n = max(1, int(dist / ((speed or self.cfg.move_speed) * DT)))
-        for k in range(1, n + 1 + settle):
-            a = min(k / n, 1.0)
-            s = 3 * a * a - 2 * a**3
-            self._rot = ik.rotation(s * turn) @ rot0
-            yield self._command(start + s * (goal - start))
-
-    def _shape(self, goal: np.ndarray, hand: np.ndarray, ticks: int = 30) -> Iterator[ExpertCommand]:
-        """Move the hand's targets linearly to ``hand`` over ``ticks`` while the palm holds ``goal``."""
-        start = self._hand.copy()
-        for k in range(1, ticks + 1):
-            self._hand = start + k / ticks * (hand - start)
-            yield self._command(goal, integrate=False)
 
     # --- the script ----------------------------------------------------------------------------
 
