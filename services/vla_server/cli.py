@@ -60,6 +60,12 @@ def serve(
     max_batch: Annotated[int | None, typer.Option(help="Most requests per model call (1 = no batching; 8).")] = None,
     max_queue_delay_ms: Annotated[float | None, typer.Option(help="Longest a batch waits for more (2.0 ms).")] = None,
     resize: Annotated[Resize | None, typer.Option(help="exact (default): reject non-224² frames; pad: resize.")] = None,
+    compile: Annotated[
+        bool | None, typer.Option("--compile/--no-compile", help="torch.compile the denoising step (off).")
+    ] = None,
+    cuda_graphs: Annotated[
+        bool | None, typer.Option("--cuda-graphs/--no-cuda-graphs", help="Replay chunks as CUDA graphs (off; CUDA).")
+    ] = None,
     threads: Annotated[int, typer.Option(help="torch intra-op threads (0 = torch default).")] = 0,
     grace: Annotated[float | None, typer.Option(help="Seconds in-flight calls get on shutdown (default 10).")] = None,
     log_level: Annotated[str, typer.Option(help="Log level.")] = "info",
@@ -80,7 +86,13 @@ def serve(
 
     if threads > 0:
         torch.set_num_threads(threads)
-    engine = {"max_batch": max_batch, "max_queue_delay_ms": max_queue_delay_ms, "resize": resize and resize.value}
+    engine = {
+        "max_batch": max_batch,
+        "max_queue_delay_ms": max_queue_delay_ms,
+        "resize": resize and resize.value,
+        "compile": compile,
+        "cuda_graphs": cuda_graphs,
+    }
     try:
         config = VlaServerConfig.load(
             preset=preset,

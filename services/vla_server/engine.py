@@ -77,6 +77,10 @@ class EngineConfig:
             model's preprocessing resizes keeping the aspect ratio and pads with black (openpi's
             ``resize_with_pad``). Either way frames then go to the preset's vision size the same way.
         warmup: run one batch at start so the first real request does not pay for lazy init.
+        compile: ``torch.compile`` the denoising step (``model/sampler.py``); compiles on warm-up.
+        cuda_graphs: replay whole chunks as CUDA graphs, one per batch bucket and prompt length (CUDA only;
+            on CPU the eager loop runs and a warning says so); warm-up captures the buckets up to
+            ``max_batch`` for the synthetic prompt, other prompt lengths on first sight.
     """
 
     max_batch: int = 8
@@ -87,6 +91,8 @@ class EngineConfig:
     max_prompt_chars: int = 512
     resize: ResizePolicy = "exact"
     warmup: bool = True
+    compile: bool = False
+    cuda_graphs: bool = False
 
     def __post_init__(self) -> None:
         if self.max_batch < 1:
@@ -117,7 +123,7 @@ class VlaEngine:
     """Validates, queues, batches and samples MoDE-VLA action chunks on one device.
 
     Args:
-        model: a ``ModeVLA`` (``sample_actions_with_counts(inputs, noise, num_steps)``).
+        model: a ``ModeVLA``, sampled through :class:`~services.vla_server.model.sampler.ChunkSampler`.
         tokenizer: from ``make_tokenizer(model.config)``.
         device: where the model lives.
         config: batching and validation settings.
@@ -146,6 +152,9 @@ class VlaEngine:
         self.preset = preset
         self.horizon = int(model.config.action_horizon)
         self.norm = None if norm is None or _is_identity(norm) else norm
+        from services.vla_server.model.sampler import ChunkSampler, SamplerOptions  # the model package, lazily
+
+        self.sampler = ChunkSampler(self.model, SamplerOptions(self.config.compile, self.config.cuda_graphs))
         self.model_calls = 0
         """Batched model calls served (warm-up excluded); tests compare it with the number of requests."""
         self.ready = False
@@ -201,7 +210,10 @@ class VlaEngine:
         if self.config.warmup:
             t0 = time.perf_counter()
             await asyncio.get_running_loop().run_in_executor(self._executor, self._warmup)
-            log.info("engine warmed up", extra={"warmup_ms": round(1e3 * (time.perf_counter() - t0), 1)})
+            log.info(
+                "engine warmed up",
+                extra={"warmup_ms": round(1e3 * (time.perf_counter() - t0), 1), "sampling": self.sampler.mode},
+            )
         self._queue = asyncio.Queue()
         self._accepting = True
         self._loop_task = asyncio.create_task(self._batch_loop(), name="vla-batch-loop")
@@ -229,6 +241,10 @@ class VlaEngine:
     def _warmup(self) -> None:
         obs = self.validate(synthetic_observation(0))
         sizes = {1, self.config.max_batch} if self.device.type == "cuda" else {1}
+        if self.sampler.graphs_on:
+            from services.vla_server.model.sampler import bucket
+
+            sizes = {bucket(n) for n in range(1, self.config.max_batch + 1)}
         for n in sorted(sizes):
             self._sample([obs] * n, [0] * n, self.config.default_num_steps)
 
@@ -383,7 +399,7 @@ class VlaEngine:
                 tails, weights = batch_prefixes(prefixes, self.horizon, self.norm)
                 rtc = {"prefix": torch.from_numpy(tails).to(self.device), "prefix_weight": torch.from_numpy(weights)}
                 rtc["prefix_weight"] = rtc["prefix_weight"].to(self.device)
-            actions, counts = self.model.sample_actions_with_counts(inputs, noise=noise, num_steps=num_steps, **rtc)
+            actions, counts = self.sampler(inputs, noise, num_steps, **rtc)
             actions_np = actions.detach().float().cpu().numpy()
             if self.norm is not None:
                 actions_np = self.norm.unnormalize("actions", actions_np)

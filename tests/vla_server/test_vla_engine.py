@@ -205,3 +205,17 @@ def test_a_diverging_request_fails_alone_and_its_batch_mates_are_served() -> Non
     assert isinstance(failed, ValidationError) and "non-finite" in str(failed)
     assert ok1.chunk.actions.shape == ok3.chunk.actions.shape == (50, 64)
     assert ok1.timing.batch_size == 3 and engine.model_calls == 1
+
+
+def test_cuda_graphs_asked_for_on_cpu_serve_the_eager_chunks(monkeypatch) -> None:
+    """``DEXMODE_VLA_ENGINE__CUDA_GRAPHS=1`` on a CPU server: the eager loop runs, answers unchanged."""
+    from services.vla_server.server import VlaServerConfig
+
+    monkeypatch.setenv("DEXMODE_VLA_ENGINE__CUDA_GRAPHS", "1")
+    config = VlaServerConfig.load(engine={"warmup": False}).engine
+    assert config.cuda_graphs and not config.compile
+    graphs = VlaEngine.load("tiny", config=config)
+    plain = VlaEngine.load("tiny", config=EngineConfig(warmup=False))
+    assert graphs.sampler.mode == "eager"
+    obs = synthetic_observation(3)
+    np.testing.assert_array_equal(graphs.infer_blocking(obs, seed=5).actions, plain.infer_blocking(obs, seed=5).actions)

@@ -19,8 +19,41 @@ from torch import Tensor, nn
 
 from services.vla_server.model.config import GemmaConfig
 
-KVCache = list[tuple[Tensor, Tensor]]
-"""Per layer ``(k, v)``, each ``[b, kv_heads, s, head_dim]``, after RoPE."""
+
+class KVCache:
+    """Static per-layer K/V buffers ``[b, kv_heads, capacity, head_dim]`` (after RoPE), written in place.
+
+    ``length`` tokens are committed. A pass over the cache writes its queries' K/V at ``length`` and attends
+    over ``[:length + queries]``; the caller commits them with :meth:`advance` (the prefix, the state token)
+    or leaves them to be overwritten by the next pass (each denoising step's actions). The buffers never
+    move or grow, so a captured CUDA graph replays on the same memory and no step copies the prefix.
+    """
+
+    def __init__(self, k: list[Tensor], v: list[Tensor]) -> None:
+        self.k, self.v, self.length = k, v, 0
+
+    @classmethod
+    def empty(cls, cfg: GemmaConfig, batch: int, capacity: int, dtype: torch.dtype, device: torch.device) -> KVCache:
+        shape = (batch, cfg.num_kv_heads, capacity, cfg.head_dim)
+        k = [torch.empty(shape, dtype=dtype, device=device) for _ in range(cfg.depth)]
+        return cls(k, [torch.empty_like(t) for t in k])
+
+    @property
+    def capacity(self) -> int:
+        return self.k[0].shape[2]
+
+    def write(self, layer: int, k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+        """Put one pass's K/V at ``length``; the keys and values it attends over (committed + its own)."""
+        end = self.length + k.shape[2]
+        if end > self.capacity:
+            raise ValueError(f"KV cache overflow: {end} tokens > capacity {self.capacity}")
+        self.k[layer][:, :, self.length : end] = k
+        self.v[layer][:, :, self.length : end] = v
+        return self.k[layer][:, :, :end], self.v[layer][:, :, :end]
+
+    def advance(self, n: int) -> None:
+        """Commit the last pass's ``n`` tokens: later passes see them and write after them."""
+        self.length += n
 
 
 class RMSNorm(nn.Module):
@@ -62,14 +95,61 @@ def mask_bias(mask: Bool[Tensor, "*b q k"], dtype: torch.dtype) -> Float[Tensor,
     return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill_(~mask, torch.finfo(dtype).min)
 
 
+@dataclass(frozen=True)
+class BlockCausal:
+    """pi0's attention layout without a dense mask: query blocks, each seeing every key up to its own end.
+
+    The queries are ``blocks`` consecutive runs (e.g. ``(prefix, state, actions)``); the keys are the cache's,
+    then the queries' own. Block ``j`` sees the cache and blocks ``0..j``, minus the padded keys. Each block
+    is one SDPA call over a key prefix, so with no padding there is no mask at all and SDPA may pick its
+    flash kernel; with padding the mask is one ``[b, 1, 1, k]`` row of key biases, broadcast.
+
+    Attributes:
+        blocks: query tokens per block, in sequence order.
+        key_bias: ``[b, k]`` additive bias over all keys (cache first), or None when every key is real.
+    """
+
+    blocks: tuple[int, ...]
+    key_bias: Float[Tensor, "b k"] | None = None
+
+    @staticmethod
+    def over(blocks: tuple[int, ...], key_valid: Bool[Tensor, "b k"] | None, dtype: torch.dtype) -> BlockCausal:
+        """The layout with ``key_valid`` (None = all real) as biases; an all-real mask becomes no mask.
+
+        Deciding "all real" reads one value back from the device: call it once per inference, not inside a
+        captured CUDA graph (pass None there when the caller knows there is no padding).
+        """
+        if key_valid is None or bool(key_valid.all()):
+            return BlockCausal(blocks)
+        return BlockCausal(blocks, mask_bias(key_valid, dtype))
+
+
+AttentionLayout = BlockCausal | Bool[Tensor, "b q k"]
+"""A :class:`BlockCausal` layout (the fast path) or a dense ``[b, q, k]`` visibility mask (any pattern)."""
+
+
 def attention(
     q: Float[Tensor, "b h q d"],
     k: Float[Tensor, "b kv k d"],
     v: Float[Tensor, "b kv k d"],
-    bias: Float[Tensor, "b q k"],
+    layout: AttentionLayout,
 ) -> Float[Tensor, "b q hd"]:
-    """Scaled dot-product attention with GQA; ``bias`` from :func:`mask_bias` (every row sees a key)."""
-    out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias[:, None], enable_gqa=k.shape[1] != q.shape[1])
+    """Scaled dot-product attention with GQA over a block-causal layout or a dense mask (every row sees a key)."""
+    gqa = k.shape[1] != q.shape[1]
+    if not isinstance(layout, BlockCausal):
+        bias = mask_bias(layout, q.dtype)[:, None]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias, enable_gqa=gqa)
+        return out.transpose(1, 2).flatten(2)
+    if sum(layout.blocks) != q.shape[2]:
+        raise ValueError(f"layout blocks {layout.blocks} do not cover {q.shape[2]} queries")
+    outs, start, cached = [], 0, k.shape[2] - q.shape[2]
+    for n in layout.blocks:
+        end = cached + start + n
+        keys = None if layout.key_bias is None else layout.key_bias[:, None, None, :end].to(q.dtype)
+        qb = q[:, :, start : start + n]
+        outs.append(F.scaled_dot_product_attention(qb, k[:, :, :end], v[:, :, :end], attn_mask=keys, enable_gqa=gqa))
+        start += n
+    out = outs[0] if len(outs) == 1 else torch.cat(outs, dim=2)
     return out.transpose(1, 2).flatten(2)
 
 
@@ -119,11 +199,10 @@ class GemmaStack(nn.Module):
 
 @dataclass
 class MixtureOutput:
-    """Final-normed outputs per stream (None where the stream was absent) and the KV cache if asked."""
+    """Final-normed outputs per stream (None where the stream was absent or not asked for)."""
 
     prefix: Tensor | None
     suffix: Tensor | None
-    cache: KVCache | None
 
 
 class MixtureTransformer(nn.Module):
@@ -141,52 +220,46 @@ class MixtureTransformer(nn.Module):
         self,
         prefix: Float[Tensor, "b sp wp"] | None,
         suffix: Float[Tensor, "b ss ws"] | None,
-        mask: Bool[Tensor, "b q k"],
+        layout: AttentionLayout,
         positions: Int[Tensor, "b q"],
         cache: KVCache | None = None,
-        return_cache: bool = False,
         need_output: bool = True,
     ) -> MixtureOutput:
         """Run the present streams through every layer.
 
         Args:
             prefix, suffix: embedded tokens of each stream; either may be None.
-            mask: queries are the present streams in order; keys are ``cache`` (if any) then the queries.
+            layout: who sees whom; queries are the present streams in order, keys are the cache's committed
+                tokens (if any) then the queries.
             positions: RoPE positions of the query tokens.
-            cache: per-layer K/V of tokens already processed (the prefix), reused read-only.
-            return_cache: return this call's per-layer K/V (used to cache the prefix).
-            need_output: with ``return_cache``, False skips the last layer's attention/MLP and the final norm,
-                whose output only MoDE reads (pi0 itself needs just the prefix K/V).
+            cache: the static K/V cache; this pass writes its K/V at ``cache.length`` (uncommitted).
+            need_output: False skips the last layer's attention/MLP and the final norm once its K/V are in
+                ``cache``: a pass that only fills the cache (pi0's prefix, the state token) needs no output.
         """
         streams = [(s, x) for s, x in ((self.vlm, prefix), (self.expert, suffix)) if x is not None]
         lengths = [x.shape[1] for _, x in streams]
         xs = [x for _, x in streams]
-        new_cache: KVCache = []
         tables = rope_tables(positions, self.vlm.cfg.head_dim, self.rope_theta)
-        bias = mask_bias(mask, xs[0].dtype)
+        last = self.vlm.cfg.depth - 1
         for i in range(self.vlm.cfg.depth):
             blocks = [cast(GemmaBlock, stack.layers[i]) for stack, _ in streams]
             parts = [blk.qkv(x) for blk, x in zip(blocks, xs, strict=True)]
-            q = torch.cat([p[0] for p in parts], dim=2)
-            k = torch.cat([p[1] for p in parts], dim=2)
-            v = torch.cat([p[2] for p in parts], dim=2)
+            q = torch.cat([p[0] for p in parts], dim=2) if len(parts) > 1 else parts[0][0]
+            k = torch.cat([p[1] for p in parts], dim=2) if len(parts) > 1 else parts[0][1]
+            v = torch.cat([p[2] for p in parts], dim=2) if len(parts) > 1 else parts[0][2]
             q = apply_rope(q, positions, self.rope_theta, tables)
             k = apply_rope(k, positions, self.rope_theta, tables)
-            if return_cache:
-                new_cache.append((k, v))
-                if not need_output and i == self.vlm.cfg.depth - 1:
-                    return MixtureOutput(prefix=None, suffix=None, cache=new_cache)
             if cache is not None:
-                k = torch.cat([cache[i][0], k], dim=2)
-                v = torch.cat([cache[i][1], v], dim=2)
-            out = attention(q, k, v, bias)
+                k, v = cache.write(i, k, v)
+                if not need_output and i == last:
+                    return MixtureOutput(prefix=None, suffix=None)
+            out = attention(q, k, v, layout)
             chunks = out.split(lengths, dim=1)
             xs = [blk.finish(x, a) for blk, x, a in zip(blocks, xs, chunks, strict=True)]
         outs = iter([stack.norm(x) for (stack, _), x in zip(streams, xs, strict=True)])
         return MixtureOutput(
             prefix=next(outs) if prefix is not None else None,
             suffix=next(outs) if suffix is not None else None,
-            cache=new_cache if return_cache else None,
         )
 
 

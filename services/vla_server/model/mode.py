@@ -119,7 +119,8 @@ class SparseMoE(nn.Module):
         # position of each token in its expert's queue, in token order, per sample
         slot_in_expert = ((onehot.cumsum(dim=1) - 1) * onehot).sum(-1)
         kept = slot_in_expert < cap
-        experts = self._loop if x.device.type == "cpu" else self._dispatch
+        eager_cpu = x.device.type == "cpu" and not torch.compiler.is_compiling()
+        experts = self._loop if eager_cpu else self._dispatch  # compiled: static shapes, no recompiles
         y = experts(x, expert, slot_in_expert, kept, cap) * (gate * kept).to(x.dtype)[..., None]
         stats = RouterStats(logits=logits, probs=probs, expert=expert, kept=kept, counts=onehot.sum(dim=1))
         return y, stats

@@ -74,6 +74,18 @@ class ModelInputs:
         sl = slice(idx, idx + 1) if isinstance(idx, int) else idx
         return replace(self, **{f.name: getattr(self, f.name)[sl] for f in fields(self)})
 
+    def trim_padding(self) -> ModelInputs:
+        """Without the token columns that are padding in every row: the same model output, a shorter prefix.
+
+        Prompts are padded to the model's token budget; a batch of short prompts (a robot's one instruction,
+        say) then has no padded key left, so attention needs no mask and may use SDPA's flash kernel. Reads
+        the mask back from the device once (a sync): call it before a captured CUDA graph, not inside.
+        """
+        keep = int(self.token_mask.any(dim=0).nonzero().max().item()) + 1 if bool(self.token_mask.any()) else 0
+        if keep == self.token_mask.shape[1] or keep == 0:
+            return self
+        return replace(self, tokens=self.tokens[:, :keep], token_mask=self.token_mask[:, :keep])
+
     @staticmethod
     def cat(batches: Sequence[ModelInputs]) -> ModelInputs:
         """Concatenate batches along the batch axis (how a server batches requests)."""

@@ -5,13 +5,17 @@ Flow-matching convention (pi0/openpi): t = 1 is noise, t = 0 is data;
 with N Euler steps ``x ← x − v/N``. The prefix (images + prompt) runs once per inference; its per-layer
 K/V and MoDE's prefix K/V are cached and reused by every denoising step.
 
-Sequence layout and mask (block-causal): ``[prefix | state | actions]`` with ``ar = [0…0 | 1 | 1 0…0]``;
-prefix tokens see only the prefix, the state token sees prefix + itself, action tokens see everything.
+Sequence layout (block-causal): ``[prefix | state | actions]`` with ``ar = [0…0 | 1 | 1 0…0]``; prefix tokens
+see only the prefix, the state token sees prefix + itself, action tokens see everything. The state token
+sees neither the noise nor the time, so inference runs it once with the prefix (``prefill``) and its K/V
+join the static cache; each denoising step then runs only the H action tokens, which see every cached key:
+no mask at all unless the prefix has padding (:class:`~services.vla_server.model.gemma.BlockCausal`).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -21,7 +25,7 @@ from torch import Tensor, nn
 
 from services.common import embodiment as emb
 from services.vla_server.model.config import ModelConfig
-from services.vla_server.model.gemma import KVCache, MixtureTransformer, make_attn_mask
+from services.vla_server.model.gemma import BlockCausal, KVCache, MixtureTransformer, make_attn_mask, mask_bias
 from services.vla_server.model.mode import MoDE, MoDEContext, RouterStats
 from services.vla_server.model.observation import ModelInputs
 from services.vla_server.model.siglip import SiglipVision
@@ -37,15 +41,26 @@ def posemb_sincos(t: Float[Tensor, " b"], dim: int, min_period: float, max_perio
 
 @dataclass
 class PrefixCache:
-    """What one inference computes once: the backbone's prefix K/V and MoDE's context."""
+    """What one inference computes once: the backbone's K/V of prefix + state, MoDE's context, the layout.
+
+    Attributes:
+        kv: the static cache, prefix and state committed, room for the H action tokens after them.
+        layout: the action tokens' attention (one block seeing every key; biases only if the prefix pads).
+        positions: ``[b, H]`` RoPE positions of the action tokens.
+        mode: MoDE's per-inference context (None without MoDE).
+    """
 
     kv: KVCache
-    pad: Tensor
+    layout: BlockCausal
+    positions: Tensor
     mode: MoDEContext | None
 
 
 class ModeVLA(nn.Module):
     """pi0 + MoDE. ``compute_loss`` for training; ``sample_actions`` (and ``…_with_counts``) for inference."""
+
+    dense_attention: bool = False
+    """Use openpi's dense ``[b, q, k]`` mask in :meth:`forward_velocity` (the reference path; slower)."""
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -78,18 +93,25 @@ class ModeVLA(nn.Module):
         pad = torch.cat([img_pad, inputs.token_mask], dim=1)
         return embs, pad, torch.zeros_like(pad)
 
-    def embed_suffix(
-        self, state: Float[Tensor, "b ds"], x_t: Float[Tensor, "b h da"], t: Float[Tensor, " b"]
-    ) -> tuple[Tensor, Bool[Tensor, "b s"], Bool[Tensor, "b s"]]:
-        """pi0's state token, then H action tokens fused with the time embedding by a swish MLP."""
+    def embed_state(self, state: Float[Tensor, "b ds"]) -> Float[Tensor, "b 1 we"]:
+        """pi0's state token (the suffix's first block)."""
+        return self.state_proj(state.to(self.dtype))[:, None]
+
+    def embed_actions(self, x_t: Float[Tensor, "b h da"], t: Float[Tensor, " b"]) -> Float[Tensor, "b h we"]:
+        """H action tokens fused with the time embedding by a swish MLP (the suffix's second block)."""
         b, h, _ = x_t.shape
         ew = self.config.expert.width
-        state_tok = self.state_proj(state.to(self.dtype))[:, None]
         time_emb = posemb_sincos(t, ew, self.config.time_min_period, self.config.time_max_period).to(self.dtype)
         act = self.action_in_proj(x_t.to(self.dtype))
         fused = torch.cat([act, time_emb[:, None].expand(b, h, ew)], dim=-1)
-        act_tok = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(fused)))
-        embs = torch.cat([state_tok, act_tok], dim=1)
+        return self.action_time_mlp_out(F.silu(self.action_time_mlp_in(fused)))
+
+    def embed_suffix(
+        self, state: Float[Tensor, "b ds"], x_t: Float[Tensor, "b h da"], t: Float[Tensor, " b"]
+    ) -> tuple[Tensor, Bool[Tensor, "b s"], Bool[Tensor, "b s"]]:
+        """``[state | actions]`` with openpi's pad and ar flags (the dense-mask reference path)."""
+        b, h, _ = x_t.shape
+        embs = torch.cat([self.embed_state(state), self.embed_actions(x_t, t)], dim=1)
         pad = torch.ones(b, h + 1, dtype=torch.bool, device=x_t.device)
         ar = torch.zeros_like(pad)
         ar[:, :2] = True  # state starts a block, the first action starts the next
@@ -116,36 +138,57 @@ class ModeVLA(nn.Module):
     def forward_velocity(
         self, inputs: ModelInputs, x_t: Float[Tensor, "b h a"], t: Float[Tensor, " b"]
     ) -> tuple[Float[Tensor, "b h a"], RouterStats | None]:
-        """The uncached velocity: one joint pass over ``[prefix | suffix]`` (training and tests)."""
+        """The uncached velocity: one joint pass over ``[prefix | state | actions]`` (training and tests).
+
+        With ``dense_attention`` set on the model the pass uses openpi's dense block-causal mask (the
+        reference the block layout is tested against); otherwise three blocks of key-prefix attention.
+        """
         p_emb, p_pad, p_ar = self.embed_prefix(inputs)
         s_emb, s_pad, s_ar = self.embed_suffix(inputs.state, x_t, t)
         pad, ar = torch.cat([p_pad, s_pad], dim=1), torch.cat([p_ar, s_ar], dim=1)
-        mask = make_attn_mask(pad, ar)
         positions = torch.cumsum(pad.long(), dim=1) - 1
-        out = self.backbone(p_emb, s_emb, mask, positions)
+        if self.dense_attention:
+            layout: BlockCausal | Tensor = make_attn_mask(pad, ar)
+        else:
+            layout = BlockCausal.over((p_pad.shape[1], 1, x_t.shape[1]), pad, self.dtype)
+        out = self.backbone(p_emb, s_emb, layout, positions)
         assert out.prefix is not None and out.suffix is not None
         return self._head(out.suffix, self._mode_context(out.prefix, p_pad, inputs))
 
-    def prefill(self, inputs: ModelInputs) -> PrefixCache:
-        """Run the prefix once: backbone K/V per layer plus MoDE's prefix K/V and sensor tokens."""
-        p_emb, p_pad, p_ar = self.embed_prefix(inputs)
-        mask = make_attn_mask(p_pad, p_ar)
+    def prefill(self, inputs: ModelInputs, padded: bool | None = None) -> PrefixCache:
+        """Run the prefix, then the state token, once: their K/V into a static cache, plus MoDE's context.
+
+        Args:
+            inputs: the observations.
+            padded: whether any prefix token is padding; None reads it from the masks (one device sync).
+                A captured CUDA graph passes what the caller found before capture.
+        """
+        p_emb, p_pad, _ = self.embed_prefix(inputs)
+        b, sp = p_pad.shape
+        h = self.config.action_horizon
+        if padded is None:
+            padded = not bool(p_pad.all())
+        bias = mask_bias(torch.cat([p_pad, p_pad.new_ones(b, 1 + h)], dim=1), self.dtype) if padded else None
+
+        def keys(n: int) -> Tensor | None:
+            return None if bias is None else bias[:, :n]
+
+        kv = KVCache.empty(self.config.vlm, b, sp + 1 + h, self.dtype, p_emb.device)
         positions = torch.cumsum(p_pad.long(), dim=1) - 1
-        out = self.backbone(p_emb, None, mask, positions, return_cache=True, need_output=self.mode is not None)
-        assert out.cache is not None
+        out = self.backbone(p_emb, None, BlockCausal((sp,), keys(sp)), positions, kv, need_output=self.mode is not None)
+        kv.advance(sp)
+        n_valid = p_pad.long().sum(dim=1, keepdim=True)  # the state token's position
+        self.backbone(None, self.embed_state(inputs.state), BlockCausal((1,), keys(sp + 1)), n_valid, kv, False)
+        kv.advance(1)
         ctx = self._mode_context(out.prefix, p_pad, inputs) if out.prefix is not None else None
-        return PrefixCache(kv=out.cache, pad=p_pad, mode=ctx)
+        actions_at = n_valid + 1 + torch.arange(h, device=p_pad.device)[None]
+        return PrefixCache(kv=kv, layout=BlockCausal((h,), bias), positions=actions_at, mode=ctx)
 
     def denoise_step(
         self, inputs: ModelInputs, cache: PrefixCache, x_t: Tensor, t: Tensor
     ) -> tuple[Float[Tensor, "b h a"], RouterStats | None]:
-        """The cached velocity: only the suffix runs, attending to the cached prefix K/V."""
-        s_emb, s_pad, s_ar = self.embed_suffix(inputs.state, x_t, t)
-        b, ns = s_pad.shape
-        prefix_part = cache.pad[:, None, :].expand(b, ns, cache.pad.shape[1])
-        mask = torch.cat([prefix_part, make_attn_mask(s_pad, s_ar)], dim=2)
-        positions = cache.pad.long().sum(dim=1, keepdim=True) + torch.cumsum(s_pad.long(), dim=1) - 1
-        out = self.backbone(None, s_emb, mask, positions, cache=cache.kv)
+        """The cached velocity: only the H action tokens run, attending to the cached prefix and state."""
+        out = self.backbone(None, self.embed_actions(x_t, t), cache.layout, cache.positions, cache=cache.kv)
         assert out.suffix is not None
         return self._head(out.suffix, cache.mode)
 
@@ -250,21 +293,44 @@ class ModeVLA(nn.Module):
         ``w = 0`` (the default) leaves a request untouched, bit for bit.
         """
         cfg = self.config
-        b = inputs.batch_size
-        shape = (b, cfg.action_horizon, cfg.action_dim)
+        shape = (inputs.batch_size, cfg.action_horizon, cfg.action_dim)
         x = torch.randn(shape, device=inputs.state.device) if noise is None else noise.float().clone()
         if (prefix is None) != (prefix_weight is None):
             raise ValueError("prefix and prefix_weight go together")
+        if use_cache:  # the eager path decides the layout here; a CUDA graph decides it before capture
+            inputs = inputs.trim_padding()
+        return self.integrate(inputs, x, num_steps, use_cache=use_cache, prefix=prefix, prefix_weight=prefix_weight)
+
+    def integrate(
+        self,
+        inputs: ModelInputs,
+        x: Float[Tensor, "b h a"],
+        num_steps: int,
+        *,
+        use_cache: bool = True,
+        prefix: Float[Tensor, "b h a"] | None = None,
+        prefix_weight: Float[Tensor, "b h"] | None = None,
+        padded: bool | None = None,
+        denoise: Callable[..., tuple[Tensor, RouterStats | None]] | None = None,
+    ) -> tuple[Float[Tensor, "b h a"], Int[Tensor, "b e"]]:
+        """The sampling loop proper, from noise ``x`` (float32, left unchanged); see :meth:`sample_actions_with_counts`.
+
+        With ``padded`` given (and no host-synchronising ``denoise``) it reads nothing back from the device,
+        so a CUDA graph can capture it whole. ``denoise`` replaces :meth:`denoise_step` (a compiled one).
+        """
+        cfg = self.config
+        b = x.shape[0]
         inpaint = None
         if prefix is not None and prefix_weight is not None:
             inpaint = (x.clone(), prefix.float(), prefix_weight.float()[..., None])
         counts = torch.zeros(b, cfg.mode.num_experts, dtype=torch.int64, device=x.device)
-        cache = self.prefill(inputs) if use_cache else None
+        cache = self.prefill(inputs, padded) if use_cache else None
+        step = denoise or self.denoise_step
         dt = -1.0 / num_steps
         for k in range(num_steps):
             t = torch.full((b,), 1.0 + k * dt, device=x.device)
             if cache is not None:
-                v, stats = self.denoise_step(inputs, cache, x, t)
+                v, stats = step(inputs, cache, x, t)
             else:
                 v, stats = self.forward_velocity(inputs, x, t)
             x = x + dt * v
