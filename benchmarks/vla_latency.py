@@ -79,20 +79,6 @@ def timeit(fns: dict[str, Callable[[], object]], iters: int, warmup: int, cuda: 
     return {k: _stats(v) for k, v in ts.items()}
 
 
-def cuda_graph_sampler(model: ModeVLA, inputs: ModelInputs, noise: torch.Tensor, steps: int) -> Callable[[], object]:
-    """Capture one whole chunk (prefix + all Euler steps) in a CUDA graph; replay copies nothing new."""
-    stream = torch.cuda.Stream()
-    stream.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(stream):
-        for _ in range(3):
-            model.sample_actions(inputs, noise=noise, num_steps=steps)
-    torch.cuda.current_stream().wait_stream(stream)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        model.sample_actions(inputs, noise=noise, num_steps=steps)
-    return graph.replay
-
-
 def chunk_flops(cfg, steps: int) -> dict[str, float]:
     """Analytical FLOPs per chunk (batch 1) on the meta device, MoDE vs backbone; the GPU routing path."""
     from torch.utils.flop_counter import FlopCounterMode
@@ -174,23 +160,18 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def cuda_variants(model: ModeVLA, inputs: ModelInputs, noise: torch.Tensor, steps: int, it: int, wu: int) -> dict:
+    """The server's other sampling modes (``model/sampler.py``): whole-chunk CUDA graphs, compiled step, both."""
+    from services.vla_server.model.sampler import ChunkSampler, SamplerOptions
+
     res: dict = {}
-    with torch.no_grad():
+    for name, opts in (("cuda_graph", SamplerOptions(cuda_graphs=True)), ("compile", SamplerOptions(compile=True)),
+                       ("compile_cuda_graph", SamplerOptions(compile=True, cuda_graphs=True))):  # fmt: skip
         try:
-            replay = cuda_graph_sampler(model, inputs, noise, steps)
-            g = timeit({"g": replay}, it, wu, True)["g"]
-            res |= {"cuda_graph_ms_p50": g["p50"], "cuda_graph_ms_p90": g["p90"]}
+            sampler = ChunkSampler(model, opts)
+            t = timeit({"s": lambda s=sampler: s(inputs, noise, steps)}, it, max(wu, 3), True)["s"]
+            res |= {f"{name}_ms_p50": t["p50"], f"{name}_ms_p90": t["p90"]}
         except Exception as e:  # report, do not hide
-            res["cuda_graph_error"] = repr(e)[:300]
-        try:
-            model.denoise_step = torch.compile(model.denoise_step, dynamic=False)  # type: ignore[method-assign]
-            model.prefill = torch.compile(model.prefill, dynamic=False)  # type: ignore[method-assign]
-            c = timeit({"c": lambda: model.sample_actions(inputs, noise=noise, num_steps=steps)}, it, max(wu, 3), True)[
-                "c"
-            ]
-            res |= {"compile_ms_p50": c["p50"], "compile_ms_p90": c["p90"]}
-        except Exception as e:
-            res["compile_error"] = repr(e)[:300]
+            res[f"{name}_error"] = repr(e)[:300]
     return res
 
 

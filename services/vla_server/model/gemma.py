@@ -95,6 +95,11 @@ def mask_bias(mask: Bool[Tensor, "*b q k"], dtype: torch.dtype) -> Float[Tensor,
     return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill_(~mask, torch.finfo(dtype).min)
 
 
+def all_true(mask: Tensor) -> bool:
+    """Whether every element is True (one device sync); False on the meta device, which holds no values."""
+    return mask.device.type != "meta" and bool(mask.all())
+
+
 @dataclass(frozen=True)
 class BlockCausal:
     """pi0's attention layout without a dense mask: query blocks, each seeing every key up to its own end.
@@ -119,7 +124,7 @@ class BlockCausal:
         Deciding "all real" reads one value back from the device: call it once per inference, not inside a
         captured CUDA graph (pass None there when the caller knows there is no padding).
         """
-        if key_valid is None or bool(key_valid.all()):
+        if key_valid is None or all_true(key_valid):
             return BlockCausal(blocks)
         return BlockCausal(blocks, mask_bias(key_valid, dtype))
 

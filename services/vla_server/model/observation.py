@@ -81,6 +81,8 @@ class ModelInputs:
         say) then has no padded key left, so attention needs no mask and may use SDPA's flash kernel. Reads
         the mask back from the device once (a sync): call it before a captured CUDA graph, not inside.
         """
+        if self.token_mask.device.type == "meta":  # no values to read (FLOP counting)
+            return self
         keep = int(self.token_mask.any(dim=0).nonzero().max().item()) + 1 if bool(self.token_mask.any()) else 0
         if keep == self.token_mask.shape[1] or keep == 0:
             return self

@@ -25,7 +25,14 @@ from torch import Tensor, nn
 
 from services.common import embodiment as emb
 from services.vla_server.model.config import ModelConfig
-from services.vla_server.model.gemma import BlockCausal, KVCache, MixtureTransformer, make_attn_mask, mask_bias
+from services.vla_server.model.gemma import (
+    BlockCausal,
+    KVCache,
+    MixtureTransformer,
+    all_true,
+    make_attn_mask,
+    mask_bias,
+)
 from services.vla_server.model.mode import MoDE, MoDEContext, RouterStats
 from services.vla_server.model.observation import ModelInputs
 from services.vla_server.model.siglip import SiglipVision
@@ -167,7 +174,7 @@ class ModeVLA(nn.Module):
         b, sp = p_pad.shape
         h = self.config.action_horizon
         if padded is None:
-            padded = not bool(p_pad.all())
+            padded = not all_true(p_pad)
         bias = mask_bias(torch.cat([p_pad, p_pad.new_ones(b, 1 + h)], dim=1), self.dtype) if padded else None
 
         def keys(n: int) -> Tensor | None:

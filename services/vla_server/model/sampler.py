@@ -76,6 +76,7 @@ class ChunkSampler:
         self.options = options or SamplerOptions()
         self.device = next(model.parameters()).device
         self._graphs: dict[GraphKey, _Graph] = {}
+        self._pool: Any = None  # one memory pool for every graph: they replay one at a time
         self._step: Callable[..., Any] | None = None
         if self.options.compile:
             self._step = torch.compile(model.denoise_step, dynamic=False)
@@ -170,7 +171,9 @@ class ChunkSampler:
                 run()
         torch.cuda.current_stream().wait_stream(side)
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
+        if self._pool is None:
+            self._pool = torch.cuda.graph_pool_handle()
+        with torch.cuda.graph(graph, pool=self._pool):  # outputs are cloned at once, so graphs may share it
             actions, counts = run()
         return _Graph(graph, static, noise, prefix, prefix_weight, actions, counts)
 
