@@ -89,6 +89,9 @@ SKILL_NAMES: tuple[str, ...] = tuple(SKILLS)
 DEFAULT_SKILL = "hold"
 """The skill a pedal or a task gets when it names none."""
 DEFAULT_AXIS = "z+"
+TRAINED_SIDE = "right"
+"""The hand every shipped skill was trained on (the in-hand stand, ``sim/scenes/inhand.py``); the copilot
+serves the other hand through the mirror (``services/common/mirror.py``)."""
 TRAINED_SKILL = "rotate"
 """The skill ``dexmode train copilot`` and ``dexmode eval copilot`` take when none is named."""
 

@@ -25,7 +25,9 @@ from jaxtyping import Float
 from prometheus_client import Counter, Gauge, Histogram
 
 from services.common.errors import ValidationError
+from services.common.mirror import mirror_observation
 from services.common.names import lookup
+from services.common.skills import TRAINED_SIDE
 from services.common.types import HandCommand, HandObservation
 from services.copilot_server.checkpoint import AXES, ObsSpec, SkillConfig, available_skills
 from services.copilot_server.experts import ExpertMixture, load_student_policy
@@ -98,6 +100,12 @@ class Skill:
         return np.clip(prev_target + self.config.action_scale * delta, self.lower, self.upper)
 
 
+def policy_view(obs: HandObservation) -> HandObservation:
+    """``obs`` as the trained hand sees it: the other hand's observation mirrored (joints and deltas map to
+    themselves, fingertip wrenches and the axis flip; ``services/common/mirror.py``)."""
+    return obs if obs.side == TRAINED_SIDE else mirror_observation(obs)
+
+
 def _axis(sk: Skill, axis: str) -> str:
     return sk.config.axes[0] if sk.config.axis_agnostic else axis
 
@@ -162,14 +170,15 @@ class CopilotEngine:
 
     def observe(self, stream: HandStream, obs: HandObservation) -> tuple[Skill, np.ndarray]:
         """Push ``obs`` into the stream's history; returns the skill and the assembled actor observation."""
-        sk = self.skill(obs.skill, obs.axis)
         if stream.side is None:
             stream.side = obs.side
         elif stream.side != obs.side:
             raise ValidationError("side", f"this stream controls the {stream.side} hand, got {obs.side!r}")
+        seen = policy_view(obs)
+        sk = self.skill(seen.skill, seen.axis)
         spec = sk.config.obs
-        history = stream.push(step_features(sk.config, obs), (obs.skill, _axis(sk, obs.axis)), spec.history)
-        return sk, assemble(spec, history, force_features(spec, obs.tactile), _axis(sk, obs.axis))
+        history = stream.push(step_features(sk.config, seen), (seen.skill, _axis(sk, seen.axis)), spec.history)
+        return sk, assemble(spec, history, force_features(spec, seen.tactile), _axis(sk, seen.axis))
 
     def step(self, stream: HandStream, obs: HandObservation) -> HandCommand:
         """One policy step on a stream: update its history, run the student, integrate the targets."""
@@ -180,12 +189,12 @@ class CopilotEngine:
     def act(self, obs: HandObservation) -> HandCommand:
         """Stateless step: the history is this observation repeated."""
         t0 = time.perf_counter()
-        sk = self.skill(obs.skill, obs.axis)
+        seen = policy_view(obs)
+        sk = self.skill(seen.skill, seen.axis)
         spec = sk.config.obs
-        feats = step_features(sk.config, obs)
-        return self._command(
-            sk, obs, assemble(spec, [feats] * spec.history, force_features(spec, obs.tactile), _axis(sk, obs.axis)), t0
-        )
+        feats = step_features(sk.config, seen)
+        vec = assemble(spec, [feats] * spec.history, force_features(spec, seen.tactile), _axis(sk, seen.axis))
+        return self._command(sk, obs, vec, t0)
 
     def _command(
         self, sk: Skill, obs: HandObservation, obs_vec: np.ndarray, t0: float, stream: HandStream | None = None

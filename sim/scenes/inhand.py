@@ -83,8 +83,8 @@ def grasp_pose(obj: str) -> np.ndarray:
     return np.array(q)
 
 
-def inhand_xml(obj: str, scale: float = 1.0) -> str:
-    """MJCF of the in-hand scene for object ``obj`` at ``scale``."""
+def inhand_xml(obj: str, scale: float = 1.0, side: str = SIDE) -> str:
+    """MJCF of the in-hand scene for object ``obj`` at ``scale`` (``side="left"``: the mirror-image stand)."""
     spec = get_object(obj)
     p = rest_position(spec, scale)
     cam = '<camera name="inhand" pos="0.23 -0.143 0.405" xyaxes="0.57 0.82 0 -0.42 0.29 0.86" fovy="45"/>'
@@ -102,11 +102,11 @@ def inhand_xml(obj: str, scale: float = 1.0) -> str:
 <light pos="-0.3 0.3 1.0" dir="0.2 -0.2 -1" diffuse="0.4 0.4 0.4"/>
 <geom name="floor" type="plane" size="1 1 0.05" material="grid" contype="{hand.WORLD_CONTYPE}" conaffinity="0"/>
 {cam}
-{hand.hand_body(SIDE, pos=" ".join(map(str, HAND_POS)))}
+{hand.hand_body(side, pos=" ".join(map(str, HAND_POS)))}
 {object_body(spec, OBJECT, " ".join(f"{x:.5g}" for x in p), scale)}
 </worldbody>
-<actuator>{hand.hand_actuators(SIDE)}</actuator>
-<sensor>{hand.hand_sensors(SIDE)}</sensor>
+<actuator>{hand.hand_actuators(side)}</actuator>
+<sensor>{hand.hand_sensors(side)}</sensor>
 </mujoco>"""
 
 
@@ -124,8 +124,8 @@ class InHandIndex:
     tip_sensors: slice  # 30 values: thumb..pinky × [force 3, torque 3]
 
     @staticmethod
-    def of(model: mujoco.MjModel) -> InHandIndex:
-        names = emb.hand_joint_names(SIDE)
+    def of(model: mujoco.MjModel, side: str = SIDE) -> InHandIndex:
+        names = emb.hand_joint_names(side)
         jids = [model.joint(n).id for n in names]
         qadr = [int(model.jnt_qposadr[j]) for j in jids]
         assert qadr == list(range(qadr[0], qadr[0] + emb.HAND_DOF)), "hand joints must be contiguous"
@@ -134,7 +134,7 @@ class InHandIndex:
         oq, od = int(model.jnt_qposadr[oj]), int(model.jnt_dofadr[oj])
         body = model.body(OBJECT).id
         geoms = tuple(int(g) for g in np.flatnonzero(model.geom_bodyid == body))
-        s0 = model.sensor(f"{emb.fingertip_name(SIDE, 'thumb')}_force").id
+        s0 = model.sensor(f"{emb.fingertip_name(side, 'thumb')}_force").id
         adr = int(model.sensor_adr[s0])
         return InHandIndex(
             hand_qpos=slice(qadr[0], qadr[0] + emb.HAND_DOF),
@@ -143,7 +143,7 @@ class InHandIndex:
             obj_dof=slice(od, od + 6),
             obj_body=body,
             obj_geoms=geoms,
-            palm_site=model.site(f"{SIDE}_palm_center").id,
+            palm_site=model.site(f"{side}_palm_center").id,
             tip_sensors=slice(adr, adr + emb.TACTILE_PER_HAND),
         )
 
