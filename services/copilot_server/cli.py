@@ -14,6 +14,8 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import typer
@@ -147,26 +149,62 @@ def evaluate(
     ),
     threads: int = typer.Option(2),
     checkpoints: Path = typer.Option(None, help="checkpoint root to evaluate (default: the shipped checkpoints)"),
+    hand: str = typer.Option("right", help="left | right (the left is served through the mirror)"),
+    on_robot: bool = typer.Option(
+        False, "--on-robot", help="on the whole robot, the arm in the peeling pose, through a copilot server"
+    ),
+    target: str = typer.Option(None, help="--on-robot: a running copilot server HOST:PORT (default: start one)"),
 ) -> None:
     """Success (≥ 2π about the axis within 20 s, no drop), drop rate and mean rad/s per object."""
+    from services.common.mirror import mirror_axis
     from services.copilot_server.training.evaluate import EvalOptions, format_table, run_eval
 
+    if hand not in ("left", "right"):
+        raise typer.BadParameter(f"unknown hand {hand!r}; expected left or right", param_hint="--hand")
+    obj_names = tuple(o for o in objects.split(",") if o)
+    if on_robot:
+        from services.copilot_server.training.on_robot import OnRobotOptions, run_on_robot
+
+        ropts = OnRobotOptions(skill=skill, hand=hand, axis=axis, trials=trials, objects=obj_names, seed=seed,
+                               baseline=baseline, target=target, root=checkpoints)  # fmt: skip
+        with _progress_bar(len(obj_names) * trials * (2 if baseline else 1), "on the robot") as tick:
+            result = run_on_robot(ropts, progress=tick)
+        if out is not None:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(result, indent=2) + "\n")
+        typer.echo(json.dumps(result, indent=2) if as_json else format_table(result))
+        return
+    stand_axis = axis if hand == "right" else mirror_axis(axis)  # the left stand is the right one's exact mirror
     opts = EvalOptions(
         skill=skill,
         trials=trials,
-        axis=axis,
-        objects=tuple(o for o in objects.split(",") if o),
+        axis=stand_axis,
+        objects=obj_names,
         seed=seed,
         baseline=baseline,
         teacher=teacher,
         threads=threads,
         root=checkpoints,
     )
-    result = run_eval(opts, out=out, update_record=update_record)
+    result = run_eval(opts, out=out, update_record=update_record and hand == "right")
+    if hand == "left":
+        result |= {"hand": "left", "axis": axis, "stand": f"the right stand on {stand_axis}, its exact mirror"}
     if as_json:
         typer.echo(json.dumps(result, indent=2))
     else:
         typer.echo(format_table(result))
+
+
+@contextmanager
+def _progress_bar(total: int, what: str) -> Iterator[Callable[[int, int], None]]:
+    """A tqdm bar on stderr; yields ``tick(done, total)``."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=what, unit="trial", file=sys.stderr)
+    try:
+        yield lambda done, _n: bar.update(done - bar.n)
+    finally:
+        bar.close()
 
 
 @serve_app.command("copilot")

@@ -208,6 +208,8 @@ def format_table(result: dict[str, Any]) -> str:
     """The paper's Table I layout: one row per object, ``k/n (p%)`` per method, with drop rate and rad/s."""
     methods = [m for m in ("baseline", "teacher", "policy") if m in result]
     label = {"baseline": "Gait baseline", "teacher": "Teacher (priv.)", "policy": "IMCopilot (student)"}
+    if result.get("on_robot"):
+        label["baseline"] = "Grasp alone"
     objs = [o for o in result[methods[0]] if o != "overall"] + ["overall"]
     head = f"{'Object':<10}" + "".join(f" | {label[m]:^30}" for m in methods)
     sub = f"{'':<10}" + "".join(f" | {'success':>12} {'drop':>6} {'rad/s':>9}" for _ in methods)
