@@ -13,11 +13,13 @@ even when the gateway clipped or overrode the previous command.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -31,7 +33,10 @@ from services.common.skills import TRAINED_SIDE
 from services.common.types import HandCommand, HandObservation
 from services.copilot_server.checkpoint import AXES, ObsSpec, SkillConfig, available_skills
 from services.copilot_server.experts import ExpertMixture, load_student_policy
+from services.copilot_server.fastpath import FastMixture, FastStudent, fast_policy
 from services.copilot_server.policy import StudentPolicy
+
+log = logging.getLogger(__name__)
 
 STEPS = Counter("dexmode_copilot_steps_total", "Copilot policy steps", ["skill"])
 STEP_SECONDS = Histogram(
@@ -72,12 +77,20 @@ class Skill:
 
     config: SkillConfig
     policy: StudentPolicy | ExpertMixture
+    fast_path: bool = True
+    """Serve through the numpy twin of the policy (``fastpath.py``); the torch policy stays the reference."""
     lower: np.ndarray = field(init=False)
     upper: np.ndarray = field(init=False)
+    fast: FastStudent | FastMixture | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         self.lower = np.asarray(self.config.joint_lower, dtype=np.float32)
         self.upper = np.asarray(self.config.joint_upper, dtype=np.float32)
+        if self.fast_path:
+            try:
+                self.fast = fast_policy(self.policy)
+            except TypeError as e:  # a layer the fast path does not know: serve with torch
+                log.warning("skill %s served by torch: %s", self.config.skill, e)
 
     @classmethod
     def load(cls, skill: str, root: Path | None = None) -> Skill:
@@ -86,6 +99,12 @@ class Skill:
 
     def delta(self, obs_vec: Float[np.ndarray, " o"], stream: HandStream | None = None) -> Float[np.ndarray, " a"]:
         """Deterministic ``Δθ`` in [-1, 1] for one assembled observation (experts route by the stream's evidence)."""
+        if self.fast is not None:
+            if isinstance(self.fast, FastMixture) and stream is not None:
+                out, stream.evidence = self.fast.step(obs_vec, stream.evidence)
+            else:
+                out = self.fast(obs_vec)
+            return np.clip(out, -1.0, 1.0)
         with torch.inference_mode():
             o = torch.from_numpy(obs_vec).unsqueeze(0)
             if isinstance(self.policy, ExpertMixture) and stream is not None:
@@ -117,7 +136,7 @@ class HandStream:
         self.side: str | None = None
         self.key: tuple[str, str] | None = None
         self.steps: deque[np.ndarray] = deque(maxlen=history)
-        self.evidence: torch.Tensor | None = None
+        self.evidence: Any = None
         """An expert skill's routing evidence since the stream (or its skill/axis) began."""
         self.count = 0
 

@@ -108,7 +108,7 @@ def test_a_stream_routes_by_the_evidence_it_accumulated_and_a_new_axis_starts_af
             expected = logp if expected is None or fresh else 0.95 * expected + logp
             want = np.clip(mix.experts[int(expected.argmax())](o)[0].numpy(), -1.0, 1.0)
         cmd = engine.step(stream, obs)
-        torch.testing.assert_close(stream.evidence, expected)
+        np.testing.assert_allclose(np.asarray(stream.evidence).reshape(-1), expected.numpy().reshape(-1), atol=1e-5)
         np.testing.assert_allclose(cmd.delta, want, rtol=1e-5, atol=1e-6)
     engine.close_stream(stream)
 
