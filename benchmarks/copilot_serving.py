@@ -2,8 +2,9 @@
 
     .venv/bin/python benchmarks/copilot_serving.py [--steps 2000] [--json]
 
-Budget (DESIGN §10 / issue 6): a Control step's round trip p99 ≤ 2 ms on loopback. Uses the shipped
-checkpoints when present, otherwise a same-shaped random student written to a temp dir.
+Budget (DESIGN §10 / issue 6): a Control step's round trip p99 ≤ 2 ms on loopback. ``core_step`` is the engine's
+own step as served (the numpy fast path), ``core_step_torch`` the same step through the torch policy, alternating.
+Uses the shipped checkpoints when present, otherwise a same-shaped random student written to a temp dir.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from services.common.clients.copilot import CopilotClient
 from services.common.net import free_port
 from services.common.types import HandObservation
 from services.copilot_server.checkpoint import available_skills
-from services.copilot_server.engine import CopilotEngine
+from services.copilot_server.engine import CopilotEngine, Skill
 
 BUDGET_P99_MS = 2.0
 
@@ -71,14 +72,17 @@ def main() -> None:
     obs = [_obs(rng, k) for k in range(args.steps)]
 
     engine = CopilotEngine.from_checkpoints(root)
-    stream = engine.open_stream()
-    for o in obs[:100]:
-        engine.step(stream, o)
-    core = []
-    for o in obs:
-        t0 = time.perf_counter()
-        engine.step(stream, o)
-        core.append(time.perf_counter() - t0)
+    reference = CopilotEngine({n: Skill(s.config, s.policy, fast_path=False) for n, s in engine.skills.items()})
+    streams = {"numpy": (engine, engine.open_stream()), "torch": (reference, reference.open_stream())}
+    for e, st in streams.values():
+        for o in obs[:100]:
+            e.step(st, o)
+    core: dict[str, list[float]] = {k: [] for k in streams}
+    for o in obs:  # alternating, so background load hits both alike
+        for name, (e, st) in streams.items():
+            t0 = time.perf_counter()
+            e.step(st, o)
+            core[name].append(time.perf_counter() - t0)
 
     port = free_port()
     # The server runs in its own process, as in deployment (a same-process server shares the client's GIL).
@@ -114,7 +118,8 @@ def main() -> None:
     result = {
         "steps": args.steps,
         "checkpoint": "shipped" if root is None else "random (same shape)",
-        "core_step": _pct(core),
+        "core_step": _pct(core["numpy"]),
+        "core_step_torch": _pct(core["torch"]),
         "grpc_control_step": _pct(ctrl),
         "grpc_act": _pct(act),
         "grpc_null_unary": _pct(null),
