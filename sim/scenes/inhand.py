@@ -83,7 +83,7 @@ def grasp_pose(obj: str) -> np.ndarray:
     return np.array(q)
 
 
-def inhand_xml(obj: str, scale: float = 1.0, side: str = SIDE) -> str:
+def inhand_xml(obj: str, scale: float = 1.0, side: emb.Side = SIDE) -> str:
     """MJCF of the in-hand scene for object ``obj`` at ``scale`` (``side="left"``: the mirror-image stand)."""
     spec = get_object(obj)
     p = rest_position(spec, scale)
@@ -124,7 +124,7 @@ class InHandIndex:
     tip_sensors: slice  # 30 values: thumb..pinky × [force 3, torque 3]
 
     @staticmethod
-    def of(model: mujoco.MjModel, side: str = SIDE) -> InHandIndex:
+    def of(model: mujoco.MjModel, side: emb.Side = SIDE) -> InHandIndex:
         names = emb.hand_joint_names(side)
         jids = [model.joint(n).id for n in names]
         qadr = [int(model.jnt_qposadr[j]) for j in jids]

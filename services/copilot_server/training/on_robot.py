@@ -15,7 +15,9 @@ the other arm and the body hold their targets; the physics is the robot's (2 ms 
   (±0.3, ±0.25, ±0.3 rad over 4–5 s periods): the palm sweeps about 30 × 16 × 35 cm, tilting as it goes, at up
   to 0.4 m/s and 3.4 m/s² (0.1 s average). Success = never dropped.
 - Dropped = the object's centre more than its radius + 4 cm from the palm site, or 5 cm below it.
-- Domain randomization per trial: object mass and friction × U(0.8, 1.2), the drop point ± 3 mm, a random yaw.
+- Domain randomization per trial: the stand's (``sim/envs/config.py`` ``DomainRandConfig``: object scale, mass,
+  friction and CoM, gravity magnitude and tilt, the hand's PD gains per joint), the drop point ± 3 mm, a random
+  yaw; the policy and the baseline get the same draws.
 
 The baseline is the grasp left alone: the hand keeps its closed targets (no copilot). Results use the stand
 evaluation's schema (``policy.<object>.{success_rate, drop_rate, rad_per_s, successes, trials}`` and ``overall``,
@@ -31,7 +33,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 import mujoco
 import numpy as np
@@ -39,6 +41,9 @@ import numpy as np
 from services.common import embodiment as emb
 from services.common.skills import DEFAULT_AXIS, TRAINED_SKILL
 from services.common.types import HandObservation
+
+if TYPE_CHECKING:
+    from sim.envs.config import DomainRandConfig
 
 HOLD_SECONDS: Final = 20.0
 COPILOT_HZ: Final = 20.0
@@ -76,27 +81,38 @@ def hold_pose(side: str) -> np.ndarray:
     return q
 
 
-def scene_xml(obj: str) -> str:
-    """The tabletop robot with its free objects replaced by one ``object`` (``obj``'s shape)."""
+def scene_xml(obj: str, scale: float = 1.0, com: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> str:
+    """The tabletop robot with its free objects replaced by one ``object`` (``obj``'s shape at ``scale``, its
+    centre of mass moved by ``com``, m)."""
     from sim.objects import get_object, object_body
     from sim.scenes.tabletop import tabletop_xml
 
     xml = tabletop_xml()
     cut, end = xml.index('<body name="obj_'), xml.index("</worldbody>")
-    return xml[:cut] + object_body(get_object(obj), "object", "0.3 0.0 1.0") + xml[end:]
+    body = object_body(get_object(obj), "object", "0.3 0.0 1.0", scale)
+    body = body.replace('<inertial pos="0 0 0"', '<inertial pos="{:.6g} {:.6g} {:.6g}"'.format(*com), 1)
+    return xml[:cut] + body + xml[end:]
 
 
 class Trial:
-    """One randomized trial's scene: the robot posed, the object grasped in ``side``'s palm."""
+    """One randomized trial: its own robot model (the stand's domain randomization drawn into it), the robot
+    posed, the object grasped in ``side``'s palm."""
 
-    def __init__(self, model: mujoco.MjModel, obj: str, side: str, rng: np.random.Generator) -> None:
+    def __init__(self, obj: str, side: str, rng: np.random.Generator) -> None:
         from sim import robot
+        from sim.envs.config import DomainRandConfig
         from sim.objects import get_object
         from sim.scenes import inhand
 
+        dr = DomainRandConfig()
+        spec = get_object(obj)
+        scale = float(rng.uniform(*dr.scale))
+        c = min(dr.com, spec.com_max)  # compiled in, as the scale: the body's frame must stay its inertial frame
+        com = tuple(float(x) for x in rng.uniform(-c, c, size=3))
+        model = mujoco.MjModel.from_xml_string(scene_xml(obj, scale, com))  # type: ignore[arg-type]
         self.model, self.side = model, side
         self.data = mujoco.MjData(model)
-        self.radius = get_object(obj).radius
+        self.radius = spec.radius * scale
         self.hand = emb.hand_slice(side)  # type: ignore[arg-type]
         self.arm = emb.arm_slice(side)  # type: ignore[arg-type]
         self.qadr = np.array([model.jnt_qposadr[model.joint(n).id] for n in emb.JOINT_NAMES])
@@ -106,11 +122,7 @@ class Trial:
         self.body = model.body("object").id
         jnt = model.joint("object").id
         self.obj_qpos = slice(int(model.jnt_qposadr[jnt]), int(model.jnt_qposadr[jnt]) + 7)
-        geoms = np.flatnonzero(model.geom_bodyid == self.body)
-        self._nominal = (model.body_mass[self.body], model.geom_friction[geoms].copy(), geoms)
-        m, f = rng.uniform(0.8, 1.2, size=2)
-        model.body_mass[self.body] = self._nominal[0] * m
-        model.geom_friction[geoms] = self._nominal[1] * f
+        self._randomize(dr, rng)
 
         home = np.array(robot.home_pose())
         home[self.arm] = hold_pose(side)
@@ -136,11 +148,23 @@ class Trial:
         mujoco.mj_step(model, d, steps // 2)
         self.t0 = d.time
 
-    def restore(self) -> None:
-        """Put the model's object mass and friction back (the model is shared by the trials)."""
-        mass, friction, geoms = self._nominal
-        self.model.body_mass[self.body] = mass
-        self.model.geom_friction[geoms] = friction
+    def _randomize(self, dr: DomainRandConfig, rng: np.random.Generator) -> None:
+        """The rest of the stand's draw (``sim/envs/config.py``; scale and CoM are compiled in): object mass and
+        friction, gravity's magnitude and tilt, this hand's PD gains per joint."""
+        m, body = self.model, self.body
+        mass = rng.uniform(*dr.mass)
+        m.body_mass[body] *= mass
+        m.body_inertia[body] *= mass
+        m.geom_friction[np.flatnonzero(m.geom_bodyid == body)] *= rng.uniform(*dr.friction)
+        tilt, az = rng.uniform(0.0, dr.gravity_tilt), rng.uniform(-np.pi, np.pi)
+        gdir = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), -np.cos(tilt)])
+        m.opt.gravity[:] = rng.uniform(*dr.gravity) * gdir
+        acts = np.arange(self.hand.start, self.hand.stop)  # actuator i drives state joint i
+        kp = m.actuator_gainprm[acts, 0] * rng.uniform(*dr.kp, size=len(acts))
+        m.actuator_gainprm[acts, 0] = kp
+        m.actuator_biasprm[acts, 1] = -kp
+        m.actuator_biasprm[acts, 2] *= rng.uniform(*dr.kv, size=len(acts))
+        mujoco.mj_setConst(m, self.data)
 
     def observation(self, skill: str, axis: str, step: int) -> HandObservation:
         d = self.data
@@ -232,20 +256,16 @@ def run_on_robot(opts: OnRobotOptions, progress: Callable[[int, int], None] | No
     t_start = time.perf_counter()
     with copilot_target(opts) as target, CopilotClient(target) as client:
         for obj in opts.objects:
-            model = mujoco.MjModel.from_xml_string(scene_xml(obj))
             for who in controllers:
                 out = rows[who].setdefault(obj, [])
-                for k in range(opts.trials):
-                    trial = Trial(model, obj, opts.hand, np.random.default_rng([opts.seed, k]))
-                    try:
-                        if who == "policy":
-                            with client.control() as stream:
-                                act = lambda o, s=stream: np.asarray(s.step(o).target, dtype=float)  # noqa: E731
-                                dropped, turned, held = trial.run(opts.seconds, carry, act, opts.skill, opts.axis)
-                        else:
-                            dropped, turned, held = trial.run(opts.seconds, carry, None, opts.skill, opts.axis)
-                    finally:
-                        trial.restore()
+                for k in range(opts.trials):  # the same draws for the policy and the baseline
+                    trial = Trial(obj, opts.hand, np.random.default_rng([opts.seed, k]))
+                    if who == "policy":
+                        with client.control() as stream:
+                            act = lambda o, s=stream: np.asarray(s.step(o).target, dtype=float)  # noqa: E731
+                            dropped, turned, held = trial.run(opts.seconds, carry, act, opts.skill, opts.axis)
+                    else:
+                        dropped, turned, held = trial.run(opts.seconds, carry, None, opts.skill, opts.axis)
                     along = sign * turned if opts.skill == "rotate" else 0.0
                     success = not dropped and (opts.skill != "rotate" or along >= 2 * np.pi)
                     out.append((success, dropped, along, held))
