@@ -68,6 +68,7 @@ class _Arm:
     hand: np.ndarray = field(default_factory=lambda: np.zeros(len(emb.HAND_JOINT_SUFFIXES)))
     bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
     integrate: np.ndarray = field(default_factory=lambda: np.ones(3))
+    track: bool = True  # solve the IK toward ``goal`` each tick (off while a joint-space move drives ``q``)
 
 
 class TwoPalms(Expert):
@@ -139,6 +140,10 @@ class TwoPalms(Expert):
         """Targets that bring both palm sites to their goals (torso pinned), with both hands' targets."""
         q = self.sim.data.ctrl[: emb.STATE_DIM].copy()
         for arm in self.arms.values():
+            if not arm.track:
+                q[arm.idx] = arm.q
+                q[emb.hand_slice(arm.side)] = arm.hand
+                continue
             arm.bias += self.cfg.sag_gain * arm.integrate * (arm.goal - self.palm(arm.side))
             goal = ik.PalmGoal(arm.goal + arm.bias, tuple(arm.rot[:, 0]), tuple(arm.rot[:, 2]))
             arm.q = ik.solve_palm(self._view, arm.side, arm.q, goal, ik.IKConfig(iters=12))  # type: ignore[arg-type]
@@ -166,6 +171,35 @@ class TwoPalms(Expert):
             arm.rot = rotation(s * turn) @ rot0
             arm.goal = start + s * (goal - start)
             yield self._command()
+
+    def solve(self, side: emb.Side, goal: np.ndarray, rot: np.ndarray, seed: np.ndarray) -> np.ndarray:
+        """``[9]`` chain angles that put ``side``'s palm at ``goal`` (plus its sag bias), frame ``rot``, solved from
+        ``seed`` (the pinned torso)."""
+        palm_goal = ik.PalmGoal(goal + self.arms[side].bias, tuple(rot[:, 0]), tuple(rot[:, 2]))
+        return ik.solve_palm(self._view, side, seed, palm_goal, ik.IKConfig(iters=300))  # type: ignore[arg-type]
+
+    def _joint_move(
+        self, side: emb.Side, goal: np.ndarray, rot: np.ndarray, seed: np.ndarray, speed: float = 1.5, settle: int = 10
+    ) -> Iterator[ExpertCommand]:
+        """``side``'s arm straight in joint space (smoothstep, peak ``speed`` rad/s) to the IK solution for palm
+        ``goal`` and frame ``rot`` found from the chain angles ``seed``, then the palm goal there.
+
+        The solve from ``seed`` picks the arm's branch (e.g. which way round the forearm is turned), which the
+        tick-by-tick IK from the previous angles then keeps.
+        """
+        arm = self.arms[side]
+        q1, q0 = self.solve(side, goal, rot, seed), arm.q.copy()
+        n = max(1, int(1.5 * float(np.abs(q1 - q0).max()) / (speed * DT)))
+        arm.track = False
+        try:
+            for k in range(1, n + 1):
+                a = k / n
+                arm.q = q0 + (3 * a * a - 2 * a**3) * (q1 - q0)
+                yield self._command()
+        finally:
+            arm.track = True
+        arm.goal, arm.rot = goal.copy(), rot.copy()
+        yield from self._hold(settle)
 
     def _shape(self, side: emb.Side, hand: np.ndarray, ticks: int = 30) -> Iterator[ExpertCommand]:
         """Move ``side``'s hand targets linearly to ``hand`` over ``ticks`` while the palms hold (no sag integral)."""

@@ -1,24 +1,29 @@
 """The scripted tube-rearranging operator: the right hand lifts the tube and turns it upright, the left takes it
-from above and inserts it.
+in a side grip near its open end and inserts it.
 
-The right hand holds the tube with the tripod pinch (:func:`sim.hand.pinch`) *across the fingertips*: the tube
-runs along the hand's ``y`` axis, index and middle on one side of it, the thumb on the other (:func:`~sim.tasks.
-tube_arms.side_frame`), so the contacts are spread along the tube. The whole half turn (inverted to upright) is the
+Both hands hold the tube with the tripod pinch *across the fingertips*: the tube runs along the hand's ``y`` axis,
+index and middle on one side of it, the thumb on the other (:func:`~sim.tasks.tube_arms.side_frame`), so the
+contacts are spread along the tube and the grip does not hinge. The whole half turn (inverted to upright) is the
 right's: two quarter turns about the fingers' axis, palm beside the tube, then palm down, then a handshake pose
-(palm toward the midline, thumb up), so no hand needs a palm-up pose. The left then pinches the standing tube from
-above, palm down, near its open end (the gear expert's top-down pinch): once the right lets go the tube hangs
-from that pinch, which turns with the palm.
+(palm toward the midline, thumb up). The left takes the standing tube thumb down, fingers turned toward the
+midline (:attr:`TubeExpertConfig.left_yaw`; thumb down with the fingers forward is past the left wrist's range),
+so its thumb and palm reach at most about 22 mm below the grip inside the rack's footprint and the grip can stay
+on the tube's upper 20 mm through the insertion. The right holds the lower end, its thumb up: the two hands' bulk
+points away from each other along the tube.
 
 1. Right: palm beside the tube, fingers forward, pinch the inverted tube near its closed end (the hand above the
    grip, clear of the rack) and lift it out; a pick that leaves it behind or tipped is redone.
 2. Right: carry it to the handover, turning palm-down, then on to the handshake pose: the tube stands upright,
    open end up; the palm then turns by the tube's observed tilt.
-3. Left: palm down, pinch it near its open end from above; the right opens and backs away.
+3. Left: from straight above (its open pinch slides down over the open end), side-pinch the tube 20 mm below
+   its open end with :func:`sim.hand.tube_pinch` (the pinch that keeps squeezing past its 10 mm anchor); the
+   right opens and backs away.
 4. Left: carry it over the target slot, stand its axis vertical (turning the palm by the observed tilt), re-aim
    from where the tube really is, and descend slowly under a force guard: the vertical palm force from the left
    arm's torques, ``f = -(J^T)^+ (tau - tau_0)``, and the pad-load change, each against a baseline that follows
    slow drift. Resistance before the slot bottom is a jam: back off and try the next point of a sunflower spiral
-   around the slot's axis; resistance near the bottom is the seat. Then release and rise.
+   around the slot's axis; resistance near the bottom is the seat. Then open, back away along the palm normal
+   and rise.
 """
 
 from __future__ import annotations
@@ -34,13 +39,16 @@ from sim.objects import TUBE
 from sim.scenes import tubes as scene
 from sim.simulator import Simulator
 from sim.tasks.base import ExpertCommand
-from sim.tasks.tube_arms import DT, TwoPalms, pinch, rotvec, side_frame, tube_pinch
+from sim.tasks.tube_arms import DT, TwoPalms, pinch, rotation, rotvec, side_frame, tube_pinch
 
 GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
 TIP_RADIUS = 0.009  # fingertip capsule radius, m: the pinch's tip sites stop this far outside the glass
 UP, LEVEL = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
-PALM_DOWN = np.diag([1.0, -1.0, -1.0])
-"""The palm frame with the fingers along world +x and the palm facing down."""
+RIGHT_PICK_SEED = np.array([0.0, 0.2, -0.3, 0.25, 0.1, -0.57, -2.6, 0.85, 0.38])
+"""Right chain angles (torso yaw, pitch, the arm's seven) near the pick, its forearm turned the far way round
+(wrist yaw near -2.6 rad): the IK's solution from home ends at the other limit (+2.8), 13-18 deg short of the
+pick frame, and the half turn from there throws the tube; from this branch the pick is reached within ~1 mm and
+the half turn by way of palm up stays in range (tracked within ~3 mm)."""
 
 
 @dataclass(frozen=True)
@@ -48,14 +56,18 @@ class TubeExpertConfig:
     """Geometry (m), speeds (m/s), forces (N) and timing of the scripted rearrangement."""
 
     right_grip: float = 0.022  # the right's pinch centre this far along the axis from the closed end
-    left_grip: float = 0.040  # the left's pinch centre this far below the open end (10 mm above the tube's centre)
-    standoff: float = 0.0  # the palm stops this much short of the pinch centre's depth (along its normal)
+    left_grip: float = 0.020  # the left's pinch centre this far below the open end
+    left_yaw: float = 0.8  # rad: the left's fingers turned this far from forward toward the midline (thumb down)
+    standoff: float = 0.0  # the right palm stops this much short of the pinch centre's depth (along its normal)
+    left_standoff: float = -0.006  # the same for the left (thumb down, its pinch closes short of the pinch centre)
     preshape: float = 0.012  # pinch opened this far past the glass before it closes around it
-    squeeze: float = 0.010  # pinch closed this far inside the glass
+    squeeze: float = 0.012  # the right's :func:`~sim.hand.tube_pinch` closed this far inside the glass at the pick
+    carry_squeeze: float = 0.012  # ... and this far once the tube is out of the rack
     left_squeeze: float = 0.018  # the left's :func:`~sim.hand.tube_pinch` closed this far inside the glass
     pick_tries: int = 3
     max_tilt: float = 0.5  # rad: a lifted tube tipped further than this from inverted (or presented) is a failure
     hover: float = 0.06  # the palm's approach distance before a grasp
+    pick_above: float = 0.12  # the right comes down onto the tube from this far straight above the grasp
     lift: float = 0.07  # the right palm rises this far after the pinch (the slot is 40 mm deep)
     handover: tuple[float, float, float] = (0.38, -0.07, 0.95)  # right palm site at the handover
     carry: float = 0.03  # tube bottom above the rack top while carrying
@@ -108,22 +120,29 @@ class TubeExpert(TwoPalms):
     def _grip_palm(self, side: emb.Side, rot: np.ndarray, point: np.ndarray) -> np.ndarray:
         """The palm site that puts ``side``'s pinch centre on ``point`` with the palm frame ``rot``."""
         cx, cy, cz = sim_hand.PINCH_CENTRE
-        return point - rot @ np.array([cx, cy if side == "right" else -cy, cz + self.cfg.standoff])
+        standoff = self.cfg.standoff if side == "right" else self.cfg.left_standoff
+        return point - rot @ np.array([cx, cy if side == "right" else -cy, cz + standoff])
 
     def _open_pinch(self) -> np.ndarray:
         return pinch(TUBE.radius + TIP_RADIUS + self.cfg.preshape)
 
-    def _grasp(self, side: emb.Side, rot: np.ndarray, point: float) -> Iterator[ExpertCommand]:
-        """Open ``side``'s pinch, come in along the palm normal (frame ``rot``) to the tube ``point`` m from its
-        closed end, and close the pinch."""
+    def _grasp(self, side: emb.Side, rot: np.ndarray, point: float, way: np.ndarray) -> Iterator[ExpertCommand]:
+        """Open ``side``'s pinch, come in along the unit direction ``way`` (frame ``rot``) to the tube ``point`` m
+        from its closed end, and close the pinch."""
         arm = self.arms[side]
         yield from self._shape(side, self._open_pinch(), ticks=15)
         grasp = self._grip_palm(side, rot, self._on_axis(point))
-        approach = grasp - self.cfg.hover * rot[:, 2]
+        approach = grasp - self.cfg.hover * way
         yield from self._move(side, approach + [0, 0, self.cfg.hover], turn=rotvec(rot @ arm.rot.T))
         yield from self._move(side, approach, speed=0.1)
         yield from self._move(side, self._grip_palm(side, rot, self._on_axis(point)), speed=0.06)
-        yield from self._shape(side, pinch(TUBE.radius + TIP_RADIUS - self.cfg.squeeze), ticks=40)
+        yield from self._shape(side, self._closed_pinch(side), ticks=40)
+
+    def _closed_pinch(self, side: emb.Side) -> np.ndarray:
+        """The right's pinch closed ``squeeze`` inside the glass; the left's harder :func:`~sim.hand.tube_pinch`."""
+        if side == "right":
+            return tube_pinch(TUBE.radius + TIP_RADIUS - self.cfg.squeeze)
+        return tube_pinch(TUBE.radius + TIP_RADIUS - self.cfg.left_squeeze)
 
     def _lifted(self) -> bool:
         """The tube out of the rack, still hanging inverted within ``max_tilt``, and in the right hand."""
@@ -140,9 +159,15 @@ class TubeExpert(TwoPalms):
         for _ in range(self.cfg.pick_tries):
             self.log.append("pick")
             top = self.tube_ends()[0][2]
-            yield from self._move("right", np.array([*right.goal[:2], max(right.goal[2], top + 0.08)]))
+            yield from self._move("right", np.array([*right.goal[:2], max(right.goal[2], top + self.cfg.pick_above)]))
+            yield from self._shape("right", self._open_pinch(), ticks=15)
+            # in joint space to straight above the grasp, on the branch of RIGHT_PICK_SEED, then down over the tube
             rot = side_frame(self.tube()[1], -LEVEL)
-            yield from self._grasp("right", rot, self.cfg.right_grip)
+            grasp = self._grip_palm("right", rot, self._on_axis(self.cfg.right_grip))
+            seed = self.solve("right", grasp, rot, RIGHT_PICK_SEED)
+            yield from self._joint_move("right", grasp + [0, 0, self.cfg.pick_above], rot, seed, speed=3.0)
+            yield from self._move("right", grasp, speed=0.06)
+            yield from self._shape("right", self._closed_pinch("right"), ticks=40)
             yield from self._move("right", right.goal + [0, 0, self.cfg.lift], speed=0.1)
             if self._lifted():
                 self.log.append("lifted")
@@ -154,12 +179,17 @@ class TubeExpert(TwoPalms):
             yield from self._move("right", right.goal + self.cfg.hover * LEVEL, speed=0.1)
         return False
 
+    def _left_frame(self) -> np.ndarray:
+        """The left's grasp frame at the handover: thumb down, fingers turned ``left_yaw`` toward the midline."""
+        return rotation(np.array([0.0, 0.0, -self.cfg.left_yaw])) @ side_frame(UP, LEVEL)
+
     def _present(self) -> Generator[ExpertCommand, None, bool]:
-        """Right: to the handover, turning palm-down (the tube level), then to the handshake pose (the tube upright,
-        open end up), then by the tube's observed tilt."""
+        """Right: squeeze (``carry_squeeze``), to the handover, turning palm-up (the tube level), then to the
+        handshake pose (the tube upright, open end up), then by the tube's observed tilt."""
         self.log.append("present")
         right = self.arms["right"]
-        turn = rotvec(side_frame(LEVEL, -UP) @ right.rot.T)
+        yield from self._shape("right", tube_pinch(TUBE.radius + TIP_RADIUS - self.cfg.carry_squeeze), ticks=10)
+        turn = rotvec(side_frame(-LEVEL, UP) @ right.rot.T)  # by way of palm up: see RIGHT_PICK_SEED
         yield from self._move("right", np.array(self.cfg.handover), speed=self.cfg.turn_speed, turn=turn, settle=10)
         turn = rotvec(side_frame(UP, LEVEL) @ right.rot.T)
         yield from self._move("right", right.goal, speed=self.cfg.turn_speed, turn=turn, settle=25)
@@ -168,15 +198,12 @@ class TubeExpert(TwoPalms):
         return bool(self.tube()[1][2] > np.cos(self.cfg.max_tilt) and self._held("right"))
 
     def _handover(self) -> Generator[ExpertCommand, None, bool]:
-        """Left: palm down, pinch the standing tube near its open end from above; right: open and back away."""
+        """Left: side-pinch the standing tube near its open end, thumb down, coming from above; right: open and
+        back away."""
         self.log.append("handover")
-        left, right = self.arms["left"], self.arms["right"]
-        grip = TUBE.length - self.cfg.left_grip
-        yield from self._shape("left", self._open_pinch(), ticks=15)
-        above = self._grip_palm("left", PALM_DOWN, self._on_axis(grip)) + [0, 0, self.cfg.hover]
-        yield from self._move("left", above, turn=rotvec(PALM_DOWN @ left.rot.T))
-        yield from self._move("left", self._grip_palm("left", PALM_DOWN, self._on_axis(grip)), speed=0.06)
-        yield from self._shape("left", tube_pinch(TUBE.radius + TIP_RADIUS - self.cfg.left_squeeze), ticks=40)
+        right = self.arms["right"]
+        rot = self._left_frame()
+        yield from self._grasp("left", rot, TUBE.length - self.cfg.left_grip, -UP)
         yield from self._hold(10)
         yield from self._shape("right", self._open_pinch(), ticks=20)
         yield from self._move("right", right.goal - 0.05 * right.rot[:, 2], speed=0.1, settle=0)
@@ -228,7 +255,7 @@ class TubeExpert(TwoPalms):
         slot = scene.slot_bottom(self.sim.model, self.sim.data, scene.TARGET_SLOT)
         return float(self.tube_ends()[1][2] - slot[2])
 
-    def _descend(self) -> Iterator[ExpertCommand]:
+    def _descend(self) -> Generator[ExpertCommand, None, str]:
         """Down at the insertion speed until the tube seats (``seated``) or meets resistance early (``jam``)."""
         arm = self.arms["left"]
         tau0, base = self._arm_torque("left").copy(), np.array([0.0, self.pad_load("left")])
@@ -252,8 +279,9 @@ class TubeExpert(TwoPalms):
             arm.integrate = np.ones(3)
 
     def _release(self) -> Iterator[ExpertCommand]:
-        """Left: open and rise."""
+        """Left: open, back away along the palm normal and rise."""
         self.log.append("release")
         left = self.arms["left"]
         yield from self._shape("left", self._open_pinch(), ticks=20)
+        yield from self._move("left", left.goal - 0.05 * left.rot[:, 2], speed=0.1, settle=0)
         yield from self._move("left", left.goal + [0, 0, 0.08], speed=0.1)
