@@ -302,31 +302,46 @@ def tube_body(spec: TubeSpec, pos: str, quat: str = "1 0 0 0") -> str:
 
 @dataclass(frozen=True)
 class PeelerSpec:
-    """A Y-peeler for ``apple_peeling``: a round handle along the body's z, a neck up from its top, a shank out
+    """A Y-peeler for ``apple_peeling``: a flat handle along the body's z, a neck up from its top, a shank out
     along the body's +y, and a fork holding the blade bar along x at the shank's end.
 
-    Held upright in a fist, the blade sits ``blade_reach`` ahead of the handle's axis and ``blade_height``
-    above its end, so the fist stays clear of the apple and of the hand holding it; the shank points at the
-    surface, so the normal force pushes the handle into the palm rather than twisting it in the grip.
+    The handle's cross-section is a stadium, wide along x (the blade's direction) and thin along y (the
+    shank's), like a moulded peeler handle: held upright in a fist with its flat side on the palm, it resists
+    turning about its own axis by its shape, not by friction alone, and it keys its yaw in the holder.
+    Held so, the blade sits ``blade_reach`` ahead of the handle's axis and ``blade_height`` above its end,
+    so the fist stays clear of the apple and of the hand holding it; the shank points at the surface, so the
+    normal force pushes the handle into the palm.
 
     Attributes:
-        handle_length, handle_radius: the handle capsule, from the body origin up, m.
+        handle_length: the handle, from the body origin up, m.
+        handle_radius, handle_half_width: the stadium's half-thickness (along y) and the offset of its two
+            round edges' axes from the handle's axis (along x), m.
         blade_half, blade_radius: the blade bar's half-length (along x) and radius, m.
-        blade_height: the shank's and the blade bar's height above the body origin, m.
+        blade_height: the blade bar's height above the body origin, m.
         blade_reach: the blade bar's offset along the body's +y from the handle's axis, m.
         fork: the fork's depth behind the blade bar, m.
-        mass: kg. friction: the blade's sliding friction (a wet apple's skin under steel is slippery).
+        fork_rise: the shank's and the fork's base's height above the blade bar (the fork's arms slope down
+            to the bar's ends, so the frame stays clear of fingers holding the apple below the cut), m.
+        mass: kg. friction: the blade's sliding friction (a wet apple's skin under steel is slippery); the
+            blade's geom outranks the apple's (priority 2), so its friction and condim 3 rule their contacts.
     """
 
     handle_length: float = 0.10
     handle_radius: float = 0.011
-    blade_half: float = 0.03
+    handle_half_width: float = 0.005
+    blade_half: float = 0.02
     blade_radius: float = 0.002
     blade_height: float = 0.13
     blade_reach: float = 0.08
     fork: float = 0.02
+    fork_rise: float = 0.015
     mass: float = 0.06
     friction: float = 0.3
+
+    @property
+    def handle_half_extent(self) -> tuple[float, float]:
+        """The handle's half-extent across x and y, m (what the holder's socket keys)."""
+        return self.handle_half_width + self.handle_radius, self.handle_radius
 
 
 PEELER: Final = PeelerSpec()
@@ -334,22 +349,34 @@ PEELER_BODY: Final = "peeler"
 PEELER_BLADE: Final = "peeler_blade"
 
 
+def _peeler_handle(spec: PeelerSpec) -> str:
+    """The stadium handle: two round edges (capsules along z) and the flat slab between them."""
+    hl, hr, w = spec.handle_length, spec.handle_radius, spec.handle_half_width
+    rubber = 'class="object" rgba="0.15 0.45 0.2 1" condim="4" friction="1.5 0.01 0.0002"'
+    edges = "".join(
+        f'<geom name="peeler_handle{"_b" if s > 0 else ""}" {rubber} type="capsule" '
+        f'fromto="{s * w:.4g} 0 {hr:.4g} {s * w:.4g} 0 {hl:.4g}" size="{hr:.4g}"/>'
+        for s in (-1, 1)
+    )
+    slab = f'<geom {rubber} type="box" pos="0 0 {0.5 * (hl + hr):.4g}" size="{w:.4g} {hr:.4g} {0.5 * (hl - hr):.4g}"/>'
+    return edges + slab
+
+
 def peeler_body(spec: PeelerSpec, pos: str) -> str:
     """MJCF body with a free joint named ``peeler``; the blade geom is ``peeler_blade``."""
-    hl, hr, bh, bz, y = spec.handle_length, spec.handle_radius, spec.blade_half, spec.blade_height, spec.blade_reach
-    yf = y - spec.fork
+    hl, bh, bz, y = spec.handle_length, spec.blade_half, spec.blade_height, spec.blade_reach
+    yf, zf = y - spec.fork, bz + spec.fork_rise
     steel = 'class="object" type="capsule" size="0.0025" rgba="0.7 0.7 0.75 1"'
-    rods = [(0, 0, hl, 0, 0, bz), (0, 0, bz, 0, yf, bz), (-bh, yf, bz, bh, yf, bz)]  # neck, shank, fork's base
-    rods += [(s * bh, yf, bz, s * bh, y - 0.003, bz) for s in (-1, 1)]  # the fork's arms, short of the bar's front
+    rods = [(0, 0, hl, 0, 0, zf), (0, 0, zf, 0, yf, zf), (-bh, yf, zf, bh, yf, zf)]  # neck, shank, fork's base
+    rods += [(s * bh, yf, zf, s * bh, y - 0.003, bz) for s in (-1, 1)]  # the fork's arms down to the bar's ends
     frame = "".join(f'<geom {steel} fromto="{" ".join(f"{v:.4g}" for v in r)}"/>' for r in rods)
     f = f'friction="{spec.friction:.4g} 0.005 0.0001"'
     return (
         f'<body name="{PEELER_BODY}" pos="{pos}"><freejoint name="{PEELER_BODY}"/>'
         f'<inertial pos="0 0 {0.5 * hl:.4g}" mass="{spec.mass:.4g}" diaginertia="8e-5 6e-5 2e-5"/>'
-        f'<geom name="peeler_handle" class="object" type="capsule" fromto="0 0 {hr:.4g} 0 0 {hl:.4g}" '
-        f'size="{hr:.4g}" rgba="0.15 0.45 0.2 1" condim="4" friction="1.5 0.01 0.0002"/>{frame}'
+        f"{_peeler_handle(spec)}{frame}"
         f'<geom name="{PEELER_BLADE}" class="object" type="capsule" '
         f'fromto="{-bh:.4g} {y:.4g} {bz:.4g} {bh:.4g} {y:.4g} '
-        f'{bz:.4g}" size="{spec.blade_radius:.4g}" condim="3" {f} rgba="0.85 0.85 0.9 1"/>'
+        f'{bz:.4g}" size="{spec.blade_radius:.4g}" priority="2" condim="3" {f} rgba="0.85 0.85 0.9 1"/>'
         "</body>"
     )

@@ -21,29 +21,33 @@ from sim.scenes.tabletop import TABLE_TOP, tabletop_xml
 
 APPLE: Final = "apple"
 """The apple's body, free joint and core geom."""
-LEFT_ARM_HOLD: Final = (-0.2911, -0.2383, 0.1991, -0.9258, 0.684, 0.9377, -0.6632)
-"""Left arm joints that put the left palm site at (0.36, 0.05, 0.97), palm up, fingers 60° right of forward
-(solved once by damped least squares on the arm alone, torso upright)."""
+LEFT_ARM_HOLD: Final = (-0.1565, -0.4, -0.0356, -0.9625, 1.3665, -0.5125, -0.4512)
+"""Left arm joints that put the left palm site at (0.36, 0.05, 0.97), palm up, fingers 15° left of forward, so
+the fingertips stand on the apple's far side from the right hand (solved once by damped least squares on the
+arm alone, torso upright)."""
+TURN_RANGE: Final = (-1.55, 0.2)
+"""How far the left arm turns the palm (and the apple) about the vertical from :data:`LEFT_ARM_HOLD`, rad
+(−95° to +15° by IK on the arm, less a margin)."""
 HOLDER_XY: Final = (0.39, -0.198)
 """The peeler's handle axis, m: 2.2 cm out of the right palm site when that is at (0.38, −0.22), facing +y."""
 HOLDER_TOP: Final = TABLE_TOP + 0.06
 """The post's top, where the handle's end rests, m."""
 SOCKET_DEPTH: Final = 0.03
-SOCKET_GAP: Final = 0.003
-"""Radial play between the handle and the socket's walls, m."""
+SOCKET_GAP: Final = 0.0015
+"""Play between the handle and the socket's walls, m (the flat handle keys its yaw to within about 15°)."""
 SETTLE_S: Final = 0.4
 
 
 def _holder() -> str:
     x, y = HOLDER_XY
-    half = PEELER.handle_radius + SOCKET_GAP
+    hx, hy = (h + SOCKET_GAP for h in PEELER.handle_half_extent)
     out = [
         f'<geom name="peeler_post" class="table" type="box" pos="{x} {y} {(TABLE_TOP + HOLDER_TOP) / 2:.4g}" '
         f'size="0.02 0.02 {(HOLDER_TOP - TABLE_TOP) / 2:.4g}" rgba="0.3 0.3 0.33 1"/>'
     ]
     zc = HOLDER_TOP + SOCKET_DEPTH / 2
-    for dx, dy, sx, sy in ((half + 0.003, 0, 0.003, half + 0.006), (-half - 0.003, 0, 0.003, half + 0.006),
-                           (0, half + 0.003, half, 0.003), (0, -half - 0.003, half, 0.003)):  # fmt: skip
+    for dx, dy, sx, sy in ((hx + 0.003, 0, 0.003, hy + 0.006), (-hx - 0.003, 0, 0.003, hy + 0.006),
+                           (0, hy + 0.003, hx, 0.003), (0, -hy - 0.003, hx, 0.003)):  # fmt: skip
         out.append(
             f'<geom class="table" type="box" pos="{x + dx:.4g} {y + dy:.4g} {zc:.4g}" '
             f'size="{sx:.4g} {sy:.4g} {SOCKET_DEPTH / 2:.4g}" rgba="0.3 0.3 0.33 1"/>'

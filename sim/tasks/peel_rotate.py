@@ -10,6 +10,7 @@ applies the finger targets it answers, as the gateway's ``CopilotHands`` does.
 from __future__ import annotations
 
 import abc
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -21,8 +22,6 @@ from services.common.types import HandObservation
 from sim.simulator import Simulator
 from sim.tasks import ik
 
-"""Counter-clockwise from above: the apple's patches pass under the blade in increasing azimuth."""
-
 
 @dataclass(frozen=True)
 class Targets:
@@ -33,7 +32,18 @@ class Targets:
 
 
 class Rotator(abc.ABC):
-    """Turns the apple by one step; ``phase`` yields the targets of each control tick until the step is done."""
+    """Turns the apple by one step; ``phase`` yields the targets of each control tick until the step is done.
+
+    Attributes:
+        turn_range: the least and most total turn of the apple (rad) the rotator can reach from the episode's
+            start.
+    """
+
+    turn_range: tuple[float, float] = (-math.inf, math.inf)
+
+    def step_range(self, turned: float) -> tuple[float, float]:
+        """The least and most step (rad) a phase can take once the apple has turned ``turned`` from the start."""
+        return self.turn_range[0] - turned, self.turn_range[1] - turned
 
     @abc.abstractmethod
     def phase(self, sim: Simulator, step: float) -> Iterator[Targets]:
@@ -83,10 +93,11 @@ class LocalRotate(Rotator):
 
     Args:
         ticks: control ticks one step takes.
+        turn_range: how far the left arm can turn the palm from where the episode starts it, rad.
     """
 
-    def __init__(self, ticks: int = 40) -> None:
-        self.ticks = ticks
+    def __init__(self, ticks: int = 40, turn_range: tuple[float, float] = (-math.inf, math.inf)) -> None:
+        self.ticks, self.turn_range = ticks, turn_range
         self._scratch: mujoco.MjData | None = None
 
     def phase(self, sim: Simulator, step: float) -> Iterator[Targets]:
@@ -113,7 +124,8 @@ class CopilotRotate(Rotator):
 
     Each phase opens a fresh stream (fresh history), sends the left hand's joint positions, last targets
     and fingertip wrenches at the skill's rate, holds each answer between observations, and closes the
-    stream after ``seconds`` (the server's rate is ``hz``; the control rate is ``emb.CONTROL_HZ``).
+    stream after ``seconds`` (the server's rate is ``hz``; the control rate is ``emb.CONTROL_HZ``). The skill
+    turns the object one way only (counter-clockwise about ``z+``), without end: every step is positive.
 
     Args:
         target: ``HOST:PORT`` of the copilot server.
@@ -130,6 +142,9 @@ class CopilotRotate(Rotator):
         self.seconds_per_rad, self.hz = seconds_per_rad, hz
         self.commands = 0
         """Copilot answers applied so far (over every phase)."""
+
+    def step_range(self, turned: float) -> tuple[float, float]:
+        return 0.0, math.inf
 
     def phase(self, sim: Simulator, step: float) -> Iterator[Targets]:
         every = max(1, round(emb.CONTROL_HZ / self.hz))

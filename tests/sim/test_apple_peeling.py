@@ -1,5 +1,5 @@
-"""``apple_peeling``: the peel model on hand-built contacts, PCR, the seeded reset, both rotation steps and the
-expert's first stroke."""
+"""``apple_peeling``: the peel model on hand-built contacts, PCR, the seeded reset, the keyed peeler holder,
+both rotation steps, the expert's first stroke and most of a ring through the copilot."""
 
 from __future__ import annotations
 
@@ -69,6 +69,18 @@ def test_seeded_reset_is_deterministic_and_holds_the_apple(sim: Simulator) -> No
     assert 0.02 < apple[2] - palm[2] < 0.06 and np.linalg.norm(apple[:2] - palm[:2]) < 0.04
 
 
+def test_the_flat_handle_keys_the_peelers_yaw_in_its_holder(sim: Simulator) -> None:
+    sim.reset(0)
+    body = sim.model.body("peeler").id
+    targets = np.array(sim.data.ctrl[: emb.STATE_DIM])
+    for sign in (1.0, -1.0):
+        sim.data.xfrc_applied[body, 3:] = (0.0, 0.0, sign * 0.05)  # N m about the handle's axis
+        sim.step(targets, 250)  # 0.5 s of physics
+        x = sim.data.xmat[body].reshape(3, 3)[:, 0]
+        assert abs(np.arctan2(x[1], x[0])) < np.deg2rad(20)
+    sim.data.xfrc_applied[body] = 0.0
+
+
 def _apple_yaw(sim: Simulator) -> float:
     x = sim.data.xmat[sim.model.body(scene.APPLE).id].reshape(3, 3)[:, 0]
     return float(np.arctan2(x[1], x[0]))
@@ -86,7 +98,8 @@ def _run_phase(sim: Simulator, rotator, step: float) -> None:
 
 def test_local_rotate_turns_the_apple_by_about_the_step(sim: Simulator) -> None:
     sim.reset(0)
-    yaw0, step = _apple_yaw(sim), np.pi / 4
+    yaw0, step = _apple_yaw(sim), -np.pi / 4  # clockwise: the way the left arm's range goes from the hold
+    assert scene.TURN_RANGE[0] <= step <= scene.TURN_RANGE[1]
     _run_phase(sim, LocalRotate(), step)
     turned = (_apple_yaw(sim) - yaw0 + np.pi) % (2 * np.pi) - np.pi
     assert turned == pytest.approx(step, abs=0.15)
@@ -116,3 +129,16 @@ def test_expert_peels_a_patch_on_seed_2() -> None:
     task = make_task("apple_peeling")
     result = run_expert(task, seed=2, max_steps=400)  # grasp, lift and the first stroke
     assert result.metrics["patches_peeled"] >= 1
+
+
+def test_expert_peels_most_of_the_ring_with_the_copilot_turning_the_apple() -> None:
+    from sim.tasks.apple_peeling import ApplePeeling
+    from sim.tasks.rollout import run_expert
+    from tests.copilot_server.test_server import LoopbackServer
+
+    server = LoopbackServer(CHECKPOINTS)
+    try:
+        result = run_expert(ApplePeeling(copilot_target=server.target), seed=8)
+    finally:
+        server.stop()
+    assert result.metrics["patches_peeled"] >= 6 and result.metrics["rotations"] >= 3
