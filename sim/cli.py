@@ -101,28 +101,47 @@ def expert(
     seed: Annotated[int, typer.Option("--seed", help="First seed.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
     video: Annotated[str | None, typer.Option("--video", help="GIF of the first seed's episode.")] = None,
+    copilot: Annotated[
+        bool,
+        typer.Option(
+            "--copilot/--no-copilot",
+            help="Tasks whose expert calls IMCopilot (apple_peeling): through a copilot server started on loopback "
+            "(default), or the scripted stand-in.",
+        ),
+    ] = True,
+    copilot_target: Annotated[str | None, typer.Option(help="Use this running copilot server instead.")] = None,
 ) -> None:
     """Run a task's scripted expert over seeds; success rate, mean progress and steps, wall time."""
     os.environ.setdefault("MUJOCO_GL", "egl")
+    import contextlib
+    import inspect
     import time
 
     from tqdm import tqdm
 
     from services.common.names import UnknownNameError
-    from sim.tasks import make_task
+    from sim.tasks import task_class
     from sim.tasks.rollout import run_expert
 
     try:
-        sim_task = make_task(task)
+        cls = task_class(task)
     except UnknownNameError as e:
         typer.echo(f"error: {e.problem}", err=True)
         raise typer.Exit(2) from None
-    t0 = time.perf_counter()
-    results = [
-        run_expert(sim_task, s, video=video if s == seed else None)
-        for s in tqdm(range(seed, seed + seeds), desc=task, unit="ep")
-    ]
-    out = {
+    calls_copilot = copilot and "copilot_target" in inspect.signature(cls).parameters
+    with contextlib.ExitStack() as stack:
+        target = None
+        if calls_copilot:
+            from services.copilot_server.server import serve_locally
+
+            target = copilot_target or stack.enter_context(serve_locally())
+        sim_task = cls(copilot_target=target) if calls_copilot else cls()
+        t0 = time.perf_counter()
+        results = [
+            run_expert(sim_task, s, video=video if s == seed else None)
+            for s in tqdm(range(seed, seed + seeds), desc=task, unit="ep")
+        ]
+    out: dict[str, object] = {
         "task": task,
         "seeds": seeds,
         "success_rate": sum(r.success for r in results) / seeds,
@@ -130,6 +149,11 @@ def expert(
         "steps_mean": round(sum(r.steps for r in results) / seeds, 2),
         "wall_s": round(time.perf_counter() - t0, 2),
     }
+    if calls_copilot:
+        out["copilot"] = True
+    if all("pcr" in r.metrics for r in results):
+        out["pcr_mean"] = round(sum(r.metrics["pcr"] for r in results) / seeds, 4)
+        out["pcr_25_mean"] = round(sum(r.metrics.get("pcr_25", 0.0) for r in results) / seeds, 4)
     typer.echo(json.dumps(out, indent=None if as_json else 2))
 
 

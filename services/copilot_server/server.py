@@ -8,7 +8,11 @@ NOT_SERVING, lets open calls finish, then stops with the grace period (``service
 
 from __future__ import annotations
 
+import asyncio
 import logging
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -109,3 +113,20 @@ async def serve(options: ServeOptions) -> None:
     server = await build(options)
     server.install_signal_handlers()
     await server.wait_for_termination()
+
+
+@contextmanager
+def serve_locally(checkpoints: Path | None = None) -> Iterator[str]:
+    """A copilot server on a free loopback port, on its own event-loop thread, for in-process tools (the
+    on-robot evaluation, the peeling expert); yields its ``HOST:PORT`` and shuts it down afterwards."""
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, daemon=True, name="copilot-server")
+    thread.start()
+    options = ServeOptions(host="127.0.0.1", port=0, checkpoints=checkpoints, grace_s=1.0)
+    server = asyncio.run_coroutine_threadsafe(build(options), loop).result(60)
+    try:
+        yield f"127.0.0.1:{server.port}"
+    finally:
+        asyncio.run_coroutine_threadsafe(server.shutdown(0.5), loop).result(10)
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(5)

@@ -26,8 +26,6 @@ evaluation's schema (``policy.<object>.{success_rate, drop_rate, rad_per_s, succ
 
 from __future__ import annotations
 
-import asyncio
-import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -212,19 +210,10 @@ def copilot_target(opts: OnRobotOptions) -> Iterator[str]:
     if opts.target:
         yield opts.target
         return
-    from services.copilot_server.server import ServeOptions, build
+    from services.copilot_server.server import serve_locally
 
-    loop = asyncio.new_event_loop()
-    thread = threading.Thread(target=loop.run_forever, daemon=True, name="copilot-server")
-    thread.start()
-    serve = ServeOptions(host="127.0.0.1", port=0, checkpoints=opts.root, grace_s=1.0)
-    server = asyncio.run_coroutine_threadsafe(build(serve), loop).result(60)
-    try:
-        yield f"127.0.0.1:{server.port}"
-    finally:
-        asyncio.run_coroutine_threadsafe(server.shutdown(0.5), loop).result(10)
-        loop.call_soon_threadsafe(loop.stop)
-        thread.join(5)
+    with serve_locally(opts.root) as target:
+        yield target
 
 
 def _summary(rows: list[tuple[bool, bool, float, float]]) -> dict[str, Any]:
