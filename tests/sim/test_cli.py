@@ -37,3 +37,11 @@ def test_module_level_imports_are_light() -> None:
     mods = {a.name for n in tree.body if isinstance(n, ast.Import) for a in n.names}
     mods |= {n.module for n in tree.body if isinstance(n, ast.ImportFrom) and n.module}
     assert mods <= {"__future__", "json", "os", "typing", "typer"}
+
+
+def test_expert_peels_through_a_copilot_server_it_starts() -> None:
+    """``dexmode sim expert --task apple_peeling``: the rotations go through IMCopilot on a loopback server."""
+    res = CliRunner().invoke(app, ["expert", "--task", "apple_peeling", "--seeds", "1", "--seed", "8", "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(next(line for line in res.output.splitlines() if line.startswith("{")))
+    assert out["copilot"] is True and out["pcr_mean"] >= 0.75 and "pcr_25_mean" in out
