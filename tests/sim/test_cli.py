@@ -43,5 +43,5 @@ def test_expert_peels_through_a_copilot_server_it_starts() -> None:
     """``dexmode sim expert --task apple_peeling``: the rotations go through IMCopilot on a loopback server."""
     res = CliRunner().invoke(app, ["expert", "--task", "apple_peeling", "--seeds", "1", "--seed", "8", "--json"])
     assert res.exit_code == 0, res.output
-    out = json.loads(next(line for line in res.output.splitlines() if line.startswith("{")))
+    out = json.loads(res.output[res.output.index('{"task"') :])  # after the progress bar's last redraw
     assert out["copilot"] is True and out["pcr_mean"] >= 0.75 and "pcr_25_mean" in out
