@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -94,6 +94,35 @@ def tasks(as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] =
     typer.echo(json.dumps(out, indent=None if as_json else 2))
 
 
+COPILOT_OPTION = typer.Option(
+    "--copilot/--no-copilot",
+    help="Tasks whose expert calls IMCopilot (apple_peeling): through a copilot server started on loopback "
+    "(default), or the scripted stand-in.",
+)
+
+
+def _task(name: str, copilot: bool, target: str | None, stack: Any) -> tuple[Any, bool]:
+    """The task (an unknown name exits 2 with one line); with ``copilot``, a task whose expert calls IMCopilot
+    gets ``target`` or a server started on loopback for the ``stack``'s lifetime. Returns it and whether it does."""
+    import inspect
+
+    from services.common.names import UnknownNameError
+    from sim.tasks import task_class
+
+    try:
+        cls = task_class(name)
+    except UnknownNameError as e:
+        typer.echo(f"error: {e.problem}", err=True)
+        raise typer.Exit(2) from None
+    if not (copilot and "copilot_target" in inspect.signature(cls).parameters):
+        return cls(), False
+    if target is None:
+        from services.copilot_server.server import serve_locally
+
+        target = stack.enter_context(serve_locally())
+    return cls(copilot_target=target), True
+
+
 @app.command("expert")
 def expert(
     task: Annotated[str, typer.Option("--task", help="Task name (dexmode sim tasks).")],
@@ -101,41 +130,20 @@ def expert(
     seed: Annotated[int, typer.Option("--seed", help="First seed.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
     video: Annotated[str | None, typer.Option("--video", help="GIF of the first seed's episode.")] = None,
-    copilot: Annotated[
-        bool,
-        typer.Option(
-            "--copilot/--no-copilot",
-            help="Tasks whose expert calls IMCopilot (apple_peeling): through a copilot server started on loopback "
-            "(default), or the scripted stand-in.",
-        ),
-    ] = True,
+    copilot: Annotated[bool, COPILOT_OPTION] = True,
     copilot_target: Annotated[str | None, typer.Option(help="Use this running copilot server instead.")] = None,
 ) -> None:
     """Run a task's scripted expert over seeds; success rate, mean progress and steps, wall time."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import contextlib
-    import inspect
     import time
 
     from tqdm import tqdm
 
-    from services.common.names import UnknownNameError
-    from sim.tasks import task_class
     from sim.tasks.rollout import run_expert
 
-    try:
-        cls = task_class(task)
-    except UnknownNameError as e:
-        typer.echo(f"error: {e.problem}", err=True)
-        raise typer.Exit(2) from None
-    calls_copilot = copilot and "copilot_target" in inspect.signature(cls).parameters
     with contextlib.ExitStack() as stack:
-        target = None
-        if calls_copilot:
-            from services.copilot_server.server import serve_locally
-
-            target = copilot_target or stack.enter_context(serve_locally())
-        sim_task = cls(copilot_target=target) if calls_copilot else cls()
+        sim_task, calls_copilot = _task(task, copilot, copilot_target, stack)
         t0 = time.perf_counter()
         results = [
             run_expert(sim_task, s, video=video if s == seed else None)
@@ -166,23 +174,19 @@ def strip(
     camera: Annotated[str, typer.Option("--camera", help="Camera (the robot's head camera sees the workspace).")] = (
         "head_left"
     ),
+    copilot: Annotated[bool, COPILOT_OPTION] = True,
 ) -> None:
     """One expert episode as a strip of key frames (like the paper's Fig. 4), with each frame's time."""
     os.environ.setdefault("MUJOCO_GL", "egl")
+    import contextlib
     import tempfile
     from pathlib import Path
 
-    from services.common.names import UnknownNameError
     from sim.render import key_frame_strip
-    from sim.tasks import make_task
     from sim.tasks.rollout import VIDEO_FPS, run_expert
 
-    try:
-        sim_task = make_task(task)
-    except UnknownNameError as e:
-        typer.echo(f"error: {e.problem}", err=True)
-        raise typer.Exit(2) from None
-    with tempfile.TemporaryDirectory() as tmp:
+    with contextlib.ExitStack() as stack, tempfile.TemporaryDirectory() as tmp:
+        sim_task, _ = _task(task, copilot, None, stack)
         gif = Path(tmp) / "episode.gif"
         result = run_expert(sim_task, seed, video=gif, camera=camera)
         path = key_frame_strip(gif, Path(out), frames, VIDEO_FPS, title=f"{task} (seed {seed})")
