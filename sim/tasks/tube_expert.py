@@ -12,7 +12,9 @@ on the tube's upper 20 mm through the insertion. The right holds the lower end, 
 points away from each other along the tube.
 
 1. Right: palm beside the tube, fingers forward, pinch the inverted tube near its closed end (the hand above the
-   grip, clear of the rack) and lift it out; a pick that leaves it behind or tipped is redone.
+   grip, clear of the rack). The closing pinch leans the tube in its 2 mm clearance until it jams; unless it leans
+   well away from the palm, the palm turns about the tube's lower end by the lean (and shifts that end back to the
+   slot's axis) so it stands free again. Then lift it out; a pick that leaves it behind or tipped is redone.
 2. Right: carry it to the handover, turning palm-down, then on to the handshake pose: the tube stands upright,
    open end up; the palm then turns by the tube's observed tilt.
 3. Left: from straight above (its open pinch slides down over the open end), side-pinch the tube 20 mm below
@@ -22,8 +24,8 @@ points away from each other along the tube.
    from where the tube really is, and descend slowly under a force guard: the vertical palm force from the left
    arm's torques, ``f = -(J^T)^+ (tau - tau_0)``, and the pad-load change, each against a baseline that follows
    slow drift. Resistance before the slot bottom is a jam: back off and try the next point of a sunflower spiral
-   around the slot's axis; resistance near the bottom is the seat. Then open, back away along the palm normal
-   and rise.
+   around the slot's axis; resistance near the bottom is the seat. Then open quickly (a slow opening tips the
+   tube onto the rim, its lower end off the axis), back away along the palm normal and rise.
 """
 
 from __future__ import annotations
@@ -65,6 +67,9 @@ class TubeExpertConfig:
     carry_squeeze: float = 0.012  # ... and this far once the tube is out of the rack
     left_squeeze: float = 0.018  # the left's :func:`~sim.hand.tube_pinch` closed this far inside the glass
     pick_tries: int = 3
+    restand: int = 2  # turns that stand the pinched tube back up in its slot before the lift
+    restand_shift: float = 1.0  # ... shifting its lower end this fraction of the way back to the slot's axis
+    restand_away: float = 0.008  # ... not when its closed end leans more than this away from the palm, m
     max_tilt: float = 0.5  # rad: a lifted tube tipped further than this from inverted (or presented) is a failure
     hover: float = 0.06  # the palm's approach distance before a grasp
     pick_above: float = 0.12  # the right comes down onto the tube from this far straight above the grasp
@@ -84,6 +89,7 @@ class TubeExpertConfig:
     search_tries: int = 25
     insert_offset: tuple[float, float] = (0.0, 0.0)  # the expert's misjudgement of the target slot's axis
     sag_gain: float = 0.15
+    release_ticks: int = 8  # the seated tube's left pinch opens this fast: slower, the fingers tip it onto the rim
 
 
 class TubeExpert(TwoPalms):
@@ -168,6 +174,8 @@ class TubeExpert(TwoPalms):
             yield from self._joint_move("right", grasp + [0, 0, self.cfg.pick_above], rot, seed, speed=3.0)
             yield from self._move("right", grasp, speed=0.06)
             yield from self._shape("right", self._closed_pinch("right"), ticks=40)
+            for _ in range(self.cfg.restand):  # the closing pinch leans the tube in its slot: stand it back up
+                yield from self._restand()
             yield from self._move("right", right.goal + [0, 0, self.cfg.lift], speed=0.1)
             if self._lifted():
                 self.log.append("lifted")
@@ -178,6 +186,26 @@ class TubeExpert(TwoPalms):
             yield from self._shape("right", self._open_pinch(), ticks=20)
             yield from self._move("right", right.goal + self.cfg.hover * LEVEL, speed=0.1)
         return False
+
+    def _source_axis(self) -> np.ndarray:
+        """``[2]`` the axis (x, y) of the source slot nearest the tube's lower end."""
+        low = self.tube_ends()[1]
+        axes = [scene.slot_bottom(self.sim.model, self.sim.data, i)[:2] for i in scene.SOURCE_SLOTS]
+        return min(axes, key=lambda a: float(np.linalg.norm(a - low[:2])))
+
+    def _restand(self) -> Iterator[ExpertCommand]:
+        """Right, pinch closed on the tube still in its slot: turn the palm about the tube's lower end by the
+        tube's lean from inverted, and shift it so the lower end comes back to the slot's axis."""
+        right = self.arms["right"]
+        _, u = self.tube()
+        top, low = self.tube_ends()
+        if (top - low) @ right.rot[:, 2] > self.cfg.restand_away:
+            return  # leaning well away from the palm: the fingertips hold it, and turning it back pushes it out
+        w = np.cross(u, -UP)
+        turn = w / max(np.linalg.norm(w), 1e-9) * np.arccos(np.clip(-u[2], -1.0, 1.0))
+        shift = np.array([*(self._source_axis() - low[:2]), 0.0]) * self.cfg.restand_shift
+        goal = low + rotation(turn) @ (right.goal - low) + shift
+        yield from self._move("right", goal, speed=0.02, turn=turn, settle=10)
 
     def _left_frame(self) -> np.ndarray:
         """The left's grasp frame at the handover: thumb down, fingers turned ``left_yaw`` toward the midline."""
@@ -282,6 +310,6 @@ class TubeExpert(TwoPalms):
         """Left: open, back away along the palm normal and rise."""
         self.log.append("release")
         left = self.arms["left"]
-        yield from self._shape("left", self._open_pinch(), ticks=20)
+        yield from self._shape("left", self._open_pinch(), ticks=self.cfg.release_ticks)
         yield from self._move("left", left.goal - 0.05 * left.rot[:, 2], speed=0.1, settle=0)
         yield from self._move("left", left.goal + [0, 0, 0.08], speed=0.1)

@@ -100,13 +100,16 @@ def test_slot_clearance_is_real_geometry(task: TubeRearranging, dx: float, rests
         assert height < 0.001 and task.success(), height
 
 
-def test_expert_hands_the_tube_over(task: TubeRearranging) -> None:
-    """Seed 8: the right picks the tube, turns it upright by way of palm up, the left takes it in its side pinch."""
-    res = run_expert(task, seed=8, max_steps=MAX_STEPS)
+def test_expert_restands_the_leaning_tube(task: TubeRearranging) -> None:
+    """Seed 0: the closing pinch leans the tube toward the palm in its slot; stood back up it lifts, and is handed
+    over and seated."""
+    res = run_expert(task, seed=0, max_steps=MAX_STEPS)
     assert res.metrics["picked"] == 1.0 and res.metrics["handed_over"] == 1.0, res.metrics
+    assert res.success and res.metrics["tube_slot_offset_m"] < 0.0025, res.metrics
 
 
 def test_expert_inserts_the_tube(task: TubeRearranging) -> None:
-    """Seed 10: handed over, carried in the left's side pinch and seated upright in the target slot, released."""
+    """Seed 10 (the tube leans away from the palm: no restand): handed over, carried in the left's side pinch and
+    seated upright in the target slot, released."""
     res = run_expert(task, seed=10, max_steps=MAX_STEPS)
     assert res.success and res.metrics["tube_tilt_rad"] < 0.15, res.metrics
