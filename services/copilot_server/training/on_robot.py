@@ -234,11 +234,12 @@ def run_on_robot(opts: OnRobotOptions, progress: Callable[[int, int], None] | No
     from services.common.clients.copilot import CopilotClient
     from services.common.skills import skill_spec
 
-    skill_spec(opts.skill)  # an unknown skill is a one-line error before anything starts
+    spec = skill_spec(opts.skill)  # an unknown skill is a one-line error before anything starts
+    turns = spec.success == "rotation"  # a turning skill is judged by its rotation; the others by drops
     if opts.hand not in emb.SIDES:
         raise ValueError(f"unknown hand {opts.hand!r}; expected one of {list(emb.SIDES)}")
     sign = emb.ROTATION_AXES.get(opts.axis, (0.0, 0.0, 1.0))[2]
-    carry = opts.skill != "rotate"
+    carry = not turns  # the arm moves while a holding skill holds
     controllers = ("policy", "baseline") if opts.baseline else ("policy",)
     total, done = len(opts.objects) * opts.trials * len(controllers), 0
     rows: dict[str, dict[str, list[tuple[bool, bool, float, float]]]] = {c: {} for c in controllers}
@@ -255,9 +256,8 @@ def run_on_robot(opts: OnRobotOptions, progress: Callable[[int, int], None] | No
                             dropped, turned, held = trial.run(opts.seconds, carry, act, opts.skill, opts.axis)
                     else:
                         dropped, turned, held = trial.run(opts.seconds, carry, None, opts.skill, opts.axis)
-                    along = sign * turned if opts.skill == "rotate" else 0.0
-                    success = not dropped and (opts.skill != "rotate" or along >= 2 * np.pi)
-                    out.append((success, dropped, along, held))
+                    along = sign * turned if turns else 0.0
+                    out.append((spec.succeeded(along, dropped), dropped, along, held))
                     done += 1
                     if progress is not None:
                         progress(done, total)
