@@ -32,7 +32,7 @@ from sim.simulator import SimState, Simulator
 from sim.tasks import ik
 from sim.tasks.base import Expert, ExpertCommand
 from sim.tasks.peel_model import blade_contacts
-from sim.tasks.peel_rotate import CopilotRotate, LocalRotate, Rotator, solve_arm
+from sim.tasks.peel_rotate import CopilotRotate, LocalRotate, PedalRotate, Rotator, solve_arm
 
 DT = 1.0 / emb.CONTROL_HZ
 
@@ -99,6 +99,10 @@ def _probe_pairs(m: mujoco.MjModel) -> list[tuple[int, int]]:
     return [(p, o) for p in peeler for o in left] + [(p, a) for p in peeler if p != blade for a in apple]
 
 
+ROBOT_COPILOT: Final = "robot"
+"""``copilot_target`` meaning the robot's own copilot, reached by the pedal (a virtual operator)."""
+
+
 class PeelExpert(Expert):
     """Grasp the peeler, then stroke every unpeeled patch the right hand reaches and turn the apple for more.
 
@@ -106,7 +110,7 @@ class PeelExpert(Expert):
         sim: the peeling scene's simulator.
         cfg: settings (default :class:`PeelExpertConfig`).
         copilot_target: a copilot server's ``HOST:PORT``: turn the apple with :class:`CopilotRotate`; None:
-            :class:`LocalRotate`.
+            :class:`LocalRotate`; ``robot`` (:data:`ROBOT_COPILOT`): :class:`PedalRotate`, the robot's own copilot.
         skill, axis: the copilot skill and axis the left pedal hands over (the task's ``TaskInfo``).
         peeled: reads which patches are off (``[patches]`` bool; the task's ring, a privileged reading).
     """
@@ -123,7 +127,11 @@ class PeelExpert(Expert):
         self.sim, self.cfg = sim, cfg or PeelExpertConfig()
         self.skill, self.axis = skill, axis
         self.rotator: Rotator = (
-            CopilotRotate(copilot_target, skill, axis) if copilot_target else LocalRotate(turn_range=scene.TURN_RANGE)
+            PedalRotate()
+            if copilot_target == ROBOT_COPILOT
+            else CopilotRotate(copilot_target, skill, axis)
+            if copilot_target
+            else LocalRotate(turn_range=scene.TURN_RANGE)
         )
         self.peeled = peeled or (lambda: np.zeros(8, dtype=bool))
         self.strokes = self.rotations = 0

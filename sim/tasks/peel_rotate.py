@@ -163,3 +163,24 @@ class CopilotRotate(Rotator):
 
     def close(self) -> None:
         self.client.close()
+
+
+class PedalRotate(Rotator):
+    """IMCopilot through the robot's own copilot: the left pedal is down for the phase (the expert presses it
+    around every phase) and the robot gateway's copilot owns the left hand, so the phase only holds the arm
+    and sends no hand targets. Used when the expert drives a robot as a (virtual) operator (``dexmode
+    collect``); the apple turns as the copilot turns it, read back from the robot.
+
+    Args:
+        seconds_per_rad: how long a phase runs per rad of ``step`` (as :class:`CopilotRotate`).
+    """
+
+    def __init__(self, seconds_per_rad: float = 4.0) -> None:
+        self.seconds_per_rad = seconds_per_rad
+
+    def step_range(self, turned: float) -> tuple[float, float]:
+        return 0.0, math.inf  # the skill turns one way, without end (as :class:`CopilotRotate`)
+
+    def phase(self, sim: Simulator, step: float) -> Iterator[Targets]:
+        for _ in range(max(1, round(abs(step) * self.seconds_per_rad * emb.CONTROL_HZ))):
+            yield Targets(None, None)

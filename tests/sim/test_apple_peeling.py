@@ -142,3 +142,19 @@ def test_expert_peels_most_of_the_ring_with_the_copilot_turning_the_apple() -> N
     finally:
         server.stop()
     assert result.metrics["patches_peeled"] >= 6 and result.metrics["rotations"] >= 3
+
+
+def test_pedal_rotate_leaves_the_hand_to_the_robots_copilot() -> None:
+    """A virtual operator's rotation phase holds the arm and sends no hand targets, for as long as the
+    loopback rotator would run, and turns one way only."""
+    from sim.tasks.apple_peeling import ApplePeeling
+    from sim.tasks.peel_expert import ROBOT_COPILOT
+    from sim.tasks.peel_rotate import PedalRotate
+
+    rot = PedalRotate(seconds_per_rad=4.0)
+    ticks = list(rot.phase(None, 0.5))  # type: ignore[arg-type]
+    assert len(ticks) == 100 and all(t.arm is None and t.hand is None for t in ticks)
+    assert rot.step_range(3.0) == (0.0, float("inf"))
+    task = ApplePeeling(copilot_target=ROBOT_COPILOT)
+    task.reset(0)
+    assert isinstance(task.expert(0).rotator, PedalRotate)  # type: ignore[attr-defined]
