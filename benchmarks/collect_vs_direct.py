@@ -24,12 +24,24 @@ from pathlib import Path
 PAPER_TASKS = ("gear_assembling", "charger_plugging", "tube_rearranging", "apple_peeling")
 
 
-def direct(task: str, seeds: list[int]) -> dict[str, float]:
-    from sim.tasks import make_task
+def direct(task: str, seeds: list[int], copilot: bool) -> dict[str, float]:
+    """The expert rolled out in the sim alone; one whose expert calls IMCopilot (peeling) reaches it on a loopback
+    copilot server when ``copilot``, as ``dexmode sim expert`` does."""
+    import contextlib
+    import inspect
+
+    from sim.tasks import task_class
     from sim.tasks.rollout import run_expert
 
-    sim_task = make_task(task)
-    results = [run_expert(sim_task, s) for s in seeds]
+    cls = task_class(task)
+    with contextlib.ExitStack() as stack:
+        if copilot and "copilot_target" in inspect.signature(cls).parameters:
+            from services.copilot_server.server import serve_locally
+
+            sim_task = cls(copilot_target=stack.enter_context(serve_locally()))
+        else:
+            sim_task = cls()
+        results = [run_expert(sim_task, s) for s in seeds]
     n = len(results)
     return {"success_rate": sum(r.success for r in results) / n, "progress_mean": sum(r.progress for r in results) / n}
 
@@ -61,7 +73,7 @@ def main() -> None:
         got = collect(task, args.episodes, args.seed, not args.no_copilot, not args.no_feedback, args.out)
         wall = time.perf_counter() - t0
         progress = sum(e["progress"] for e in got["episodes"]) / len(got["episodes"])
-        ref = direct(task, seeds)
+        ref = direct(task, seeds, not args.no_copilot)
         rows.append({"task": task, "episodes": args.episodes, "copilot": not args.no_copilot,
                      "feedback": not args.no_feedback,
                      "path_success_rate": got["success_rate"], "path_progress_mean": round(progress, 4),
