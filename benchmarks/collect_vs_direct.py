@@ -28,14 +28,13 @@ def direct(task: str, seeds: list[int], copilot: bool) -> dict[str, float]:
     """The expert rolled out in the sim alone; one whose expert calls IMCopilot (peeling) reaches it on a loopback
     copilot server when ``copilot``, as ``dexmode sim expert`` does."""
     import contextlib
-    import inspect
 
     from sim.tasks import task_class
     from sim.tasks.rollout import run_expert
 
     cls = task_class(task)
     with contextlib.ExitStack() as stack:
-        if copilot and "copilot_target" in inspect.signature(cls).parameters:
+        if copilot and cls.calls_copilot:
             from services.copilot_server.server import serve_locally
 
             sim_task = cls(copilot_target=stack.enter_context(serve_locally()))

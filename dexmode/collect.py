@@ -127,8 +127,6 @@ def collect_episode(
     acts on the world it predicts, as an operator without video, force or tactile feedback would), and it ends the
     episode when it believes the task done.
     """
-    import inspect
-
     import numpy as np
 
     from services.common.tasks import task_info
@@ -139,7 +137,7 @@ def collect_episode(
 
     info = task_info(task)
     shadow = make_task(task)
-    if copilot and "copilot_target" in inspect.signature(type(shadow)).parameters:
+    if copilot and shadow.calls_copilot:
         from sim.tasks.peel_expert import ROBOT_COPILOT
 
         shadow = type(shadow)(copilot_target=ROBOT_COPILOT)  # its IMCopilot phases: the pedal, the robot's copilot

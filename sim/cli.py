@@ -104,8 +104,6 @@ COPILOT_OPTION = typer.Option(
 def _task(name: str, copilot: bool, target: str | None, stack: Any) -> tuple[Any, bool]:
     """The task (an unknown name exits 2 with one line); with ``copilot``, a task whose expert calls IMCopilot
     gets ``target`` or a server started on loopback for the ``stack``'s lifetime. Returns it and whether it does."""
-    import inspect
-
     from services.common.names import UnknownNameError
     from sim.tasks import task_class
 
@@ -114,7 +112,7 @@ def _task(name: str, copilot: bool, target: str | None, stack: Any) -> tuple[Any
     except UnknownNameError as e:
         typer.echo(f"error: {e.problem}", err=True)
         raise typer.Exit(2) from None
-    if not (copilot and "copilot_target" in inspect.signature(cls).parameters):
+    if not (copilot and cls.calls_copilot):
         return cls(), False
     if target is None:
         from services.copilot_server.server import serve_locally

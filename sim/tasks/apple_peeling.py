@@ -39,6 +39,7 @@ class ApplePeeling(SimTask):
 
     name = "apple_peeling"
     hands = ("left", "right")
+    calls_copilot = True
 
     def __init__(self, sim: Simulator | None = None, peel: PeelConfig | None = None,
                  expert_config: PeelExpertConfig | None = None, copilot_target: str | None = None) -> None:  # fmt: skip

@@ -57,6 +57,9 @@ class SimTask(abc.ABC):
     """The hands the task uses."""
     settle_s: ClassVar[float] = 1.0
     """Seconds a rollout runs on after ``success()`` first holds (the hold after a lift, the rest after a seat)."""
+    calls_copilot: ClassVar[bool] = False
+    """The expert reaches IMCopilot itself: the task takes ``copilot_target`` (a server's ``HOST:PORT``, or
+    ``peel_expert.ROBOT_COPILOT`` for the robot's own copilot behind the pedal)."""
 
     def __init__(self, sim: Simulator | None = None) -> None:
         self.sim = sim if sim is not None else Simulator(self.info.scene)
