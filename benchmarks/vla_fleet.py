@@ -38,37 +38,26 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dexmode.health import wait_grpc_serving  # noqa: E402
 from services.common.clients.vla import AsyncVlaClient  # noqa: E402
 from services.common.net import free_port  # noqa: E402
 from services.common.proto_gen.dexmode.v1 import vla_pb2  # noqa: E402
 from services.common.vla_values import synthetic_observation  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from vla_serving import ServerProcess  # noqa: E402
+
 BUDGET_P99_MS_16 = 100.0
 
 
-class Server:
+class Server(ServerProcess):
     """``dexmode serve vla`` in its own process, with its Prometheus port for the batch histogram."""
 
     def __init__(self, args: argparse.Namespace) -> None:
-        self.port, self.metrics_port = free_port(), free_port()
-        cmd = [sys.executable, "-m", "dexmode.cli", "serve", "vla", "--preset", args.preset, "--device", args.device]
-        cmd += ["--dtype", args.dtype, "--host", "127.0.0.1", "--port", str(self.port), "--threads", str(args.threads)]
-        cmd += ["--max-batch", str(args.max_batch), "--max-queue-delay-ms", str(args.max_queue_delay_ms)]
-        cmd += ["--metrics-port", str(self.metrics_port), "--log-level", "warning"]
-        cmd += [
-            "--compile" if args.compile else "--no-compile",
-            "--cuda-graphs" if args.cuda_graphs else "--no-cuda-graphs",
-        ]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-
-    def wait_serving(self, timeout: float) -> None:
-        wait_grpc_serving(
-            f"127.0.0.1:{self.port}",
-            timeout,
-            alive=lambda: self.proc.poll() is None,
-            describe=lambda: self.proc.stderr.read() if self.proc.stderr and self.proc.poll() is not None else "",
-        )
+        self.metrics_port = free_port()
+        extra = ["--metrics-port", str(self.metrics_port)]
+        extra += ["--compile" if args.compile else "--no-compile"]
+        extra += ["--cuda-graphs" if args.cuda_graphs else "--no-cuda-graphs"]
+        super().__init__(args, args.max_batch, args.max_queue_delay_ms, tuple(extra))
 
     def batch_histogram(self) -> tuple[float, float]:
         """``(sum, count)`` of ``dexmode_vla_batch_size`` so far."""
@@ -80,13 +69,6 @@ class Server:
         """User + system CPU time of the server process (Linux ``/proc``)."""
         fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(15)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
 
 
 class GpuSampler:

@@ -62,14 +62,16 @@ def _server(args: argparse.Namespace, max_batch: int, delay_ms: float) -> Server
     return ServerThread(VlaServer(VlaServerConfig(host="127.0.0.1", port=0), engine)).start()
 
 
-class _ServerProcess:
-    """``dexmode serve vla`` in its own process, as a robot would meet it (no shared GIL with the client)."""
+class ServerProcess:
+    """``dexmode serve vla`` in its own process, as a robot would meet it (no shared GIL with the client);
+    ``extra`` flags go on its command line (``benchmarks/vla_fleet.py``: metrics port, sampling modes)."""
 
-    def __init__(self, args: argparse.Namespace, max_batch: int, delay_ms: float) -> None:
+    def __init__(self, args: argparse.Namespace, max_batch: int, delay_ms: float, extra: tuple[str, ...] = ()) -> None:
         self.port = free_port()
         cmd = [sys.executable, "-m", "dexmode.cli", "serve", "vla", "--preset", args.preset, "--device", args.device]
         cmd += ["--dtype", args.dtype, "--host", "127.0.0.1", "--port", str(self.port), "--threads", str(args.threads)]
         cmd += ["--max-batch", str(max_batch), "--max-queue-delay-ms", str(delay_ms), "--log-level", "warning"]
+        cmd += list(extra)
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
     def wait_serving(self, timeout: float = 180.0) -> None:
@@ -101,7 +103,7 @@ def latency(args: argparse.Namespace) -> dict[str, Any]:
     )
     loop = asyncio.new_event_loop()
     loop.run_until_complete(engine.start())
-    server = _ServerProcess(args, max_batch=16, delay_ms=2.0)
+    server = ServerProcess(args, max_batch=16, delay_ms=2.0)
     obs = synthetic_observation(0)
 
     def in_process(seed: int) -> float:
