@@ -53,12 +53,35 @@ def bucket(n: int) -> int:
 
 
 @dataclass
-class _Graph:
-    graph: torch.cuda.CUDAGraph
+class _Chunk:
+    """What one chunk is sampled from: the inputs, the noise and the RTC prefix (both or neither)."""
+
     inputs: ModelInputs
     noise: Tensor
-    prefix: Tensor | None
-    prefix_weight: Tensor | None
+    prefix: Tensor | None = None
+    prefix_weight: Tensor | None = None
+
+    def tensors(self) -> list[Tensor | None]:
+        inputs = [getattr(self.inputs, f.name) for f in fields(ModelInputs)]
+        return [*inputs, self.noise, self.prefix, self.prefix_weight]
+
+    def padded_to(self, size: int) -> _Chunk:
+        """New buffers of ``size`` rows, the last request repeated: a captured graph's own static inputs."""
+        pad = {f.name: _pad_rows(getattr(self.inputs, f.name), size) for f in fields(ModelInputs)}
+        rtc = [None if x is None else _pad_rows(x, size) for x in (self.prefix, self.prefix_weight)]
+        return _Chunk(dataclasses.replace(self.inputs, **pad), _pad_rows(self.noise.float(), size), *rtc)
+
+    def copy_into(self, static: _Chunk) -> None:
+        """Write this chunk's rows over the first rows of ``static``'s buffers."""
+        for src, dst in zip(self.tensors(), static.tensors(), strict=True):
+            if src is not None and dst is not None:
+                dst[: src.shape[0]].copy_(src)
+
+
+@dataclass
+class _Graph:
+    graph: torch.cuda.CUDAGraph
+    static: _Chunk
     actions: Tensor
     counts: Tensor
 
@@ -113,55 +136,30 @@ class ChunkSampler:
                     inputs, noise.float(), num_steps, prefix=prefix, prefix_weight=prefix_weight,
                     padded=padded, denoise=self._step,
                 )  # fmt: skip
-            return self._replay(inputs, noise, num_steps, prefix, prefix_weight, padded)
+            return self._replay(_Chunk(inputs, noise, prefix, prefix_weight), num_steps, padded)
 
     # --- CUDA graphs -------------------------------------------------------------------------------
 
-    def _replay(
-        self,
-        inputs: ModelInputs,
-        noise: Tensor,
-        num_steps: int,
-        prefix: Tensor | None,
-        prefix_weight: Tensor | None,
-        padded: bool,
-    ) -> tuple[Tensor, Tensor]:
-        b = inputs.batch_size
+    def _replay(self, chunk: _Chunk, num_steps: int, padded: bool) -> tuple[Tensor, Tensor]:
+        b = chunk.inputs.batch_size
         size = bucket(b)
-        key: GraphKey = (size, inputs.tokens.shape[1], padded, num_steps, prefix is not None)
+        key: GraphKey = (size, chunk.inputs.tokens.shape[1], padded, num_steps, chunk.prefix is not None)
         g = self._graphs.get(key)
         if g is None:
-            tail = None if prefix is None else _pad_rows(prefix, size)
-            weight = None if prefix_weight is None else _pad_rows(prefix_weight, size)
-            g = self._capture(_pad_batch(inputs, size), _pad_rows(noise, size), num_steps, tail, weight, padded)
-            self._graphs[key] = g
+            g = self._graphs[key] = self._capture(chunk.padded_to(size), num_steps, padded)
             log.info("captured a CUDA graph", extra={"batch": size, "tokens": key[1], "steps": num_steps})
-        for f in fields(ModelInputs):
-            getattr(g.inputs, f.name)[:b].copy_(getattr(inputs, f.name))
-        g.noise[:b].copy_(noise)
-        if prefix is not None and prefix_weight is not None and g.prefix is not None and g.prefix_weight is not None:
-            g.prefix[:b].copy_(prefix)
-            g.prefix_weight[:b].copy_(prefix_weight)
+        chunk.copy_into(g.static)
         g.graph.replay()
         return g.actions[:b].clone(), g.counts[:b].clone()
 
-    def _capture(
-        self,
-        inputs: ModelInputs,
-        noise: Tensor,
-        num_steps: int,
-        prefix: Tensor | None,
-        prefix_weight: Tensor | None,
-        padded: bool,
-    ) -> _Graph:
-        """Warm up on a side stream (lazy init, compilation, cuBLAS workspaces), then capture one chunk."""
-        static = dataclasses.replace(inputs, **{f.name: getattr(inputs, f.name).clone() for f in fields(inputs)})
-        noise = noise.float().clone()
+    def _capture(self, static: _Chunk, num_steps: int, padded: bool) -> _Graph:
+        """Warm up on a side stream (lazy init, compilation, cuBLAS workspaces), then capture one chunk whose inputs
+        are ``static``'s buffers."""
 
         def run() -> tuple[Tensor, Tensor]:
             return self.model.integrate(
-                static, noise, num_steps, prefix=prefix, prefix_weight=prefix_weight, padded=padded,
-                denoise=self._step,
+                static.inputs, static.noise, num_steps, prefix=static.prefix, prefix_weight=static.prefix_weight,
+                padded=padded, denoise=self._step,
             )  # fmt: skip
 
         side = torch.cuda.Stream()
@@ -175,14 +173,10 @@ class ChunkSampler:
             self._pool = torch.cuda.graph_pool_handle()
         with torch.cuda.graph(graph, pool=self._pool):  # outputs are cloned at once, so graphs may share it
             actions, counts = run()
-        return _Graph(graph, static, noise, prefix, prefix_weight, actions, counts)
+        return _Graph(graph, static, actions, counts)
 
 
 def _pad_rows(x: Tensor, size: int) -> Tensor:
     """``x`` with its last row repeated up to ``size`` rows (a clone: the graph's own buffer)."""
     extra = size - x.shape[0]
     return torch.cat([x, x[-1:].expand(extra, *x.shape[1:])]) if extra else x.clone()
-
-
-def _pad_batch(inputs: ModelInputs, size: int) -> ModelInputs:
-    return dataclasses.replace(inputs, **{f.name: _pad_rows(getattr(inputs, f.name), size) for f in fields(inputs)})

@@ -125,6 +125,21 @@ def test_cuda_graph_option_falls_back_to_eager_on_cpu(golden_case):
     assert [bucket(n) for n in (1, 2, 3, 5, 8, 9)] == [1, 2, 4, 8, 8, 16]
 
 
+def test_a_graphs_static_buffers_pad_to_the_bucket_and_take_new_rows(golden_case):
+    """The CUDA-graph bookkeeping on the CPU: a 3-request chunk padded to its bucket of 4 (the last request
+    repeated, fresh buffers), then a 2-request chunk written over the first rows, the rest untouched."""
+    from services.vla_server.model.sampler import _Chunk
+
+    _, inputs, noise = golden_case
+    weight = torch.rand(3, noise.shape[1])
+    static = _Chunk(inputs, noise, noise * 0.5, weight).padded_to(4)
+    assert static.inputs.batch_size == 4 and static.noise.data_ptr() != noise.data_ptr()
+    assert torch.equal(static.inputs.images[3], inputs.images[2]) and torch.equal(static.prefix_weight[3], weight[2])
+    _Chunk(inputs[:2], -noise[:2], noise[:2], weight[:2]).copy_into(static)
+    assert torch.equal(static.noise[:2], -noise[:2]) and torch.equal(static.noise[2], noise[2])
+    assert torch.equal(static.prefix[:2], noise[:2]) and torch.equal(static.prefix[3], noise[2] * 0.5)
+
+
 COMPILE_CHECK = textwrap.dedent(
     """
     import sys, torch
