@@ -116,14 +116,18 @@ async def serve(options: ServeOptions) -> None:
 
 
 @contextmanager
-def serve_locally(checkpoints: Path | None = None) -> Iterator[str]:
-    """A copilot server on a free loopback port, on its own event-loop thread, for in-process tools (the
+def serve_locally(checkpoints: Path | None = None, token: str | None = None) -> Iterator[str]:
+    """A copilot server on a free loopback port, on its own event-loop thread, for in-process tools and tests (the
     on-robot evaluation, the peeling expert); yields its ``HOST:PORT`` and shuts it down afterwards."""
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_forever, daemon=True, name="copilot-server")
     thread.start()
-    options = ServeOptions(host="127.0.0.1", port=0, checkpoints=checkpoints, grace_s=1.0)
-    server = asyncio.run_coroutine_threadsafe(build(options), loop).result(60)
+    options = ServeOptions(host="127.0.0.1", port=0, checkpoints=checkpoints, token=token, grace_s=1.0)
+    try:
+        server = asyncio.run_coroutine_threadsafe(build(options), loop).result(60)
+    except BaseException:
+        loop.call_soon_threadsafe(loop.stop)
+        raise
     try:
         yield f"127.0.0.1:{server.port}"
     finally:

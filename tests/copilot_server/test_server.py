@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import asyncio
+import contextlib
 import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,25 +22,19 @@ from services.common.errors import ValidationError
 from services.common.net import free_port
 from services.common.proto_gen.dexmode.v1 import copilot_pb2, copilot_pb2_grpc
 from services.copilot_server.engine import CopilotEngine
-from services.copilot_server.server import ServeOptions, build
+from services.copilot_server.server import serve_locally
 from tests.copilot_server.test_engine import hand_obs
 
 
 class LoopbackServer:
-    """A real copilot server on its own event loop thread."""
+    """A real copilot server on its own event loop thread (``serve_locally``), stopped by :meth:`stop`."""
 
     def __init__(self, root: Path, token: str | None = None) -> None:
-        self.loop = asyncio.new_event_loop()
-        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
-        self.thread.start()
-        opts = ServeOptions(host="127.0.0.1", port=0, checkpoints=root, token=token, grace_s=1.0)
-        self.server = asyncio.run_coroutine_threadsafe(build(opts), self.loop).result(30)
-        self.target = f"127.0.0.1:{self.server.port}"
+        self._stack = contextlib.ExitStack()
+        self.target = self._stack.enter_context(serve_locally(root, token))
 
     def stop(self) -> None:
-        asyncio.run_coroutine_threadsafe(self.server.shutdown(0.5), self.loop).result(10)
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self.thread.join(5)
+        self._stack.close()
 
 
 @pytest.fixture
