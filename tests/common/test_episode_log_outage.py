@@ -81,10 +81,11 @@ def test_connections_cut_again_and_again(server: EmbeddedRedis, tmp_path: Path) 
     frames = _frames(4_000)
     stop = threading.Event()
     admin = connect(server.url)
+    killed = []
 
     def killer() -> None:
         while not stop.wait(0.015):
-            admin.execute_command("CLIENT", "KILL", "TYPE", "normal", "SKIPME", "yes")
+            killed.append(int(admin.execute_command("CLIENT", "KILL", "TYPE", "normal", "SKIPME", "yes")))
 
     w = EpisodeWriter(server.url, "outage-kill", config=WriterConfig(spill_dir=tmp_path, batch_size=64))
     t = threading.Thread(target=killer)
@@ -95,7 +96,9 @@ def test_connections_cut_again_and_again(server: EmbeddedRedis, tmp_path: Path) 
         stop.set()
         t.join()
     w.close(timeout=30)
-    assert w.stats().outages >= 1
+    # the writer's connections were cut while it wrote (whether a cut surfaced as an outage or was retried
+    # inside the client depends on timing), and every frame still landed exactly once
+    assert sum(killed) >= 5 and w.stats().pending == 0 and w.stats().rejected == 0
     _assert_exactly_once(server.url, "outage-kill", frames)
 
 
