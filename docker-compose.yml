@@ -32,7 +32,7 @@ services:
   vla_server:
     build: { context: ., dockerfile: docker/vla_server.Dockerfile }
     image: dexmode/vla_server:latest
-    command: ["dexmode", "serve", "vla", "--preset", "${VLA_PRESET:-tiny}", "--checkpoint", "${VLA_CHECKPOINT:-services/vla_server/checkpoints/demo_tiny}",
+    command: ["dexmode", "serve", "vla", "--preset", "${VLA_PRESET:-mini}", "--checkpoint", "${VLA_CHECKPOINT:-services/vla_server/checkpoints/demo}",
               "--port", "50051", "--metrics-port", "9101", "--threads", "1"]
     environment:
       <<: *common-env

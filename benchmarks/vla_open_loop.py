@@ -1,6 +1,6 @@
 """Open-loop fit: how closely a checkpoint's sampled chunks follow the demonstrated ones, per joint group.
 
-    .venv/bin/python benchmarks/vla_open_loop.py --dataset DIR [--checkpoint services/vla_server/checkpoints/demo_tiny]
+    .venv/bin/python benchmarks/vla_open_loop.py --dataset DIR [--checkpoint services/vla_server/checkpoints/demo]
         [--stride 10] [--steps 10] [--json]
 
 On every ``stride``-th frame of a LeRobot dataset (``dexmode dataset export``), the checkpoint samples a chunk
@@ -41,7 +41,7 @@ def main() -> int:
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", type=Path, required=True)
-    p.add_argument("--checkpoint", type=Path, default=Path("services/vla_server/checkpoints/demo_tiny"))
+    p.add_argument("--checkpoint", type=Path, default=Path("services/vla_server/checkpoints/demo"))
     p.add_argument("--stride", type=int, default=10)
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--json", action="store_true")

@@ -16,7 +16,7 @@ from services.common import embodiment as emb
 from services.common.tasks import DEMO_TASK
 
 REPO = Path(__file__).resolve().parent.parent
-DEMO_CHECKPOINT = REPO / "services/vla_server/checkpoints/demo_tiny"
+DEMO_CHECKPOINT = REPO / "services/vla_server/checkpoints/demo"
 GATEWAY = "http://127.0.0.1:8080"
 
 

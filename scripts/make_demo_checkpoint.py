@@ -1,7 +1,7 @@
 """Remake the demo checkpoint by the user's own pipeline: collect -> export -> train (DESIGN §12-14).
 
     .venv/bin/python scripts/make_demo_checkpoint.py --out out/demo_pipeline [--episodes 48] [--seed 1000] \
-        [--steps 8000] [--install]
+        [--steps 8000] [--preset mini] [--install]
 
 1. ``dexmode collect --task tabletop_pick``: the expert as a virtual operator through the teleop gateway and the
    robot gateway (lockstep sim), the three VLA cameras logged at 50 Hz. By default ``--no-copilot``: the expert's
@@ -9,10 +9,11 @@
    palm-down pick grasp in about 2 of 3 episodes (``benchmarks/collect_vs_direct.py``), which would cap a
    policy that calls it below the demo's 80 % bar; ``--copilot`` collects that way;
 2. ``dexmode dataset export`` of the successful episodes into a LeRobotDataset v3.0;
-3. ``dexmode train vla --preset tiny`` on it, from scratch, on the CPU.
+3. ``dexmode train vla --preset mini`` on it, from scratch, on the CPU (``tiny``'s action expert is narrower
+   than the action and cannot fit it: ``config.check_capacity``).
 
 Each step's command line and JSON answer go to ``--out/pipeline.json``; ``--install`` copies the final
-checkpoint into ``services/vla_server/checkpoints/demo_tiny`` with that record and the collection seeds (which
+checkpoint into ``services/vla_server/checkpoints/demo`` with that record and the collection seeds (which
 ``dexmode eval vla`` refuses as evaluation seeds). Every step resumes: collection is skipped when
 ``collect.json`` exists, export is idempotent, training continues with ``--resume``.
 """
@@ -29,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-DEMO = ROOT / "services/vla_server/checkpoints/demo_tiny"
+DEMO = ROOT / "services/vla_server/checkpoints/demo"
 TASK = "tabletop_pick"
 
 
@@ -53,6 +54,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1000, help="first collection seed (eval uses 5000+)")
     parser.add_argument("--steps", type=int, default=8000)
     parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--preset", default="mini")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of the training step")
     parser.add_argument("--lr", type=float, default=2e-3)
     parser.add_argument("--copilot", action="store_true", help="send the expert's pedal (IMCopilot holds)")
     parser.add_argument("--install", action="store_true", help="copy the result over the shipped demo checkpoint")
@@ -74,9 +77,9 @@ def main() -> None:
         raise SystemExit("no successful episode to train on")
     episodes = [x for eid in good for x in ("--episodes", eid)]
     exported = run(["dexmode", "dataset", "export", "--out", str(out / "dataset"), *episodes, "--json"], steps)
-    trained = run(["dexmode", "train", "vla", "--dataset", str(out / "dataset"), "--preset", "tiny", "--out",
+    trained = run(["dexmode", "train", "vla", "--dataset", str(out / "dataset"), "--preset", args.preset, "--out",
                    str(out / "train"), "--steps", str(args.steps), "--batch-size", str(args.batch_size), "--lr",
-                   str(args.lr), "--threads", "1", "--resume", "--json"], steps)  # fmt: skip
+                   str(args.lr), "--threads", str(args.threads), "--resume", "--json"], steps)  # fmt: skip
     seeds = [e["seed"] for e in collected["episodes"]]
     record = {"task": TASK, "steps": steps, "collect": {k: collected[k] for k in ("success_rate", "wall_s")},
               "collected_episodes": len(collected["episodes"]), "trained_on_episodes": len(good),

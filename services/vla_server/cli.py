@@ -48,7 +48,7 @@ def _setup_logging(level: str) -> None:
 
 @app.command("serve")
 def serve(
-    preset: Annotated[str | None, typer.Option(help="Preset without --checkpoint (paper, small, tiny).")] = None,
+    preset: Annotated[str | None, typer.Option(help="Preset without --checkpoint (paper, small, mini, tiny).")] = None,
     checkpoint: Annotated[str | None, typer.Option(help="Checkpoint directory (safetensors + config.json).")] = None,
     port: Annotated[int | None, typer.Option(help="gRPC port (default 50051).")] = None,
     host: Annotated[str | None, typer.Option(help="Bind address (default 0.0.0.0).")] = None,

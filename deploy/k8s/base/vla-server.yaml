@@ -20,7 +20,7 @@ spec:
           command: ["dexmode", "serve", "vla", "--port", "50051", "--metrics-port", "9101", "--threads", "2"]
           env:
             - { name: DEXMODE_VLA_DEVICE, value: cpu }
-            - { name: DEXMODE_VLA_CHECKPOINT, value: services/vla_server/checkpoints/demo_tiny }
+            - { name: DEXMODE_VLA_CHECKPOINT, value: services/vla_server/checkpoints/demo }
             - name: DEXMODE_VLA_TOKEN
               valueFrom: { secretKeyRef: { name: dexmode, key: vla-token, optional: true } }
             - { name: DEXMODE_LOG_FORMAT, value: json }

@@ -175,6 +175,25 @@ def small() -> ModelConfig:
 
 
 @register_preset
+def mini() -> ModelConfig:
+    """The smallest preset that can fit its demonstrations on a CPU: the demo checkpoint and the Table II runs.
+
+    Its action expert is wider (128) than the action (64 dims). ``tiny``'s 32-wide expert projects every
+    noisy action into 32 dims and back, so its velocity has rank <= 32 and the flow loss cannot fall
+    below about half the noise's variance (``check_capacity``).
+    """
+    return ModelConfig(
+        name="mini",
+        vision=VisionConfig(width=64, depth=2, mlp_dim=128, num_heads=2, patch_size=8, image_size=96),
+        vlm=GemmaConfig(width=128, depth=2, mlp_dim=256, num_heads=2, num_kv_heads=1, head_dim=32),
+        expert=GemmaConfig(width=128, depth=2, mlp_dim=256, num_heads=2, num_kv_heads=1, head_dim=32),
+        mode=MoDEConfig(num_experts=8, expert_mlp_dim=64, num_heads=2, head_dim=32),
+        vocab_size=259,
+        max_token_len=16,
+    )
+
+
+@register_preset
 def tiny() -> ModelConfig:
     """CPU tests: forward + 10-step sample well under a second."""
     return ModelConfig(
@@ -185,6 +204,23 @@ def tiny() -> ModelConfig:
         mode=MoDEConfig(num_experts=8, expert_mlp_dim=32, num_heads=2, head_dim=16),
         vocab_size=259,
         max_token_len=16,
+    )
+
+
+def check_capacity(cfg: ModelConfig) -> str | None:
+    """Why this config cannot fit a flow-matching target, or None.
+
+    The velocity is ``action_out_proj`` of the expert's width-``w`` stream, so its rank is at most ``w``. The
+    target ``ε − a`` carries independent noise in every one of the ``action_dim`` dims, and a rank-``w``
+    prediction leaves at least ``(action_dim − w) / action_dim`` of its variance unexplained.
+    """
+    w, a = cfg.expert.width, cfg.action_dim
+    if w >= a:
+        return None
+    return (
+        f"preset {cfg.name!r}: the action expert's width {w} is below the action's {a} dims, so the predicted "
+        f"velocity has rank <= {w} and the flow loss cannot fall below about {(a - w) / a:.2f}; train a wider "
+        "preset (mini, small, paper)"
     )
 
 

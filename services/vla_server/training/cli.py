@@ -1,7 +1,7 @@
 """``dexmode train vla``: train MoDE-VLA on a LeRobotDataset. Module level imports typer/stdlib only.
 
 dexmode train vla --dataset out/datasets/pick --preset small --out out/train/pick-small
-torchrun --nproc-per-node 2 --no-python dexmode train vla --dataset ... --preset tiny --out ...
+torchrun --nproc-per-node 2 --no-python dexmode train vla --dataset ... --preset mini --out ...
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ app = typer.Typer(pretty_exceptions_show_locals=False, help="Train MoDE-VLA.", n
 @app.command("vla")
 def train_vla(
     dataset: Annotated[Path, typer.Option("--dataset", help="LeRobotDataset v3.0 directory.")],
-    preset: Annotated[str, typer.Option("--preset", help="Model preset: paper, small, tiny.")],
+    preset: Annotated[str, typer.Option("--preset", help="Model preset: paper, small, mini, tiny.")],
     out: Annotated[
         Path | None, typer.Option("--out", help="Run directory (default out/train/vla/PRESET-ABLATION).")
     ] = None,
@@ -54,6 +54,7 @@ def train_vla(
     """Train MoDE-VLA (flow matching + MoE aux losses, copilot hand masked while c > 0.5); torchrun for DDP."""
     from services.common.errors import DexmodeError
     from services.common.names import UnknownNameError
+    from services.vla_server.model.config import check_capacity
     from services.vla_server.training.lerobot_data import load_key_map
     from services.vla_server.training.setup import TrainArgs
     from services.vla_server.training.trainer import Trainer
@@ -69,6 +70,8 @@ def train_vla(
             command=shlex.join(["dexmode", *sys.argv[1:]]),
         )  # fmt: skip
         trainer = Trainer(args)
+        if (why := check_capacity(trainer.cfg)) and trainer.dist.main:
+            typer.secho(f"warning: {why}", fg=typer.colors.YELLOW, err=True)
         summary = trainer.run()
         trainer.close()
     except (DexmodeError, UnknownNameError, ValueError, OSError) as exc:

@@ -65,3 +65,31 @@ def test_cli_info_json():
 def test_cli_unknown_preset_exits_2():
     result = CliRunner().invoke(app, ["info", "--preset", "tinny"])
     assert result.exit_code == 2
+
+
+def _velocity_rank(name: str, n: int = 160) -> int:
+    """Rank of the first action token's velocity over ``n`` noisy chunks at one observation and time."""
+    from services.vla_server.model.observation import ModelInputs
+
+    torch.manual_seed(0)
+    cfg = get_preset(name)
+    model = build_model(cfg).eval()
+    s, k = cfg.vision.image_size, cfg.max_token_len
+    one = {"images": torch.randn(1, 3, 3, s, s), "image_masks": torch.ones(1, 3, dtype=torch.bool),
+           "tokens": torch.randint(0, 200, (1, k)), "token_mask": torch.ones(1, k, dtype=torch.bool),
+           "state": torch.randn(1, 63), "force": torch.randn(1, 14), "tactile": torch.randn(1, 60)}  # fmt: skip
+    inputs = ModelInputs(**{key: x.expand(n, *x.shape[1:]) for key, x in one.items()})
+    with torch.no_grad():
+        v, _ = model.forward_velocity(inputs, torch.randn(n, cfg.action_horizon, cfg.action_dim), torch.full((n,), 0.5))
+    first = v[:, 0] - v[:, 0].mean(dim=0)
+    return int(torch.linalg.matrix_rank(first, rtol=1e-4))
+
+
+def test_a_narrow_action_expert_cannot_fit_the_flow_target_and_training_says_so():
+    """tiny's 32-wide expert gives a rank-32 velocity for a 64-dim target (why its demo never fit); mini is full."""
+    from services.vla_server.model.config import check_capacity
+
+    assert _velocity_rank("tiny") == get_preset("tiny").expert.width == 32
+    assert _velocity_rank("mini") == 64
+    assert "width 32 is below the action's 64 dims" in check_capacity(get_preset("tiny"))
+    assert all(check_capacity(get_preset(n)) is None for n in ("mini", "small", "paper"))
