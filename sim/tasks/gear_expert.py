@@ -11,7 +11,12 @@ the gear over the shaft from where the gear really is. The descent is slow; it e
 force on the palm from the right arm's joint torques, ``f = -(J^T)^+ (tau - tau_0)``, and the fingertips'
 pad forces, each against a baseline that follows slow drift. Resistance before the seat is a jam: the expert
 backs off and tries the next point of a spiral (a sunflower pattern) around the shaft; resistance within a
-few mm of the plate is the seat. A gear that falls out of the pinch is picked again.
+few mm of the plate is the seat. A descent that stops with the gear already on the shaft's axis and down it
+(the bore rubbing the shaft, or the arm sagging short of the goal) counts as seated too: the release lets the
+gear slide the rest of the way. A gear that falls out of the pinch is picked again.
+
+The gears are picked in ``order``, except that a gear with another still lying behind it (where the wrist and
+forearm hang at its pinch) waits until that one is gone.
 """
 
 from __future__ import annotations
@@ -60,10 +65,15 @@ class GearExpertConfig:
     jam_tactile: float = 2.0
     baseline_rate: float = 0.05  # per tick: how fast the force baselines follow a slow drift
     seat_depth: float = 0.003  # gear bottom within this of the plate: resistance here is the seat
+    slide_depth: float = 0.005  # gear bottom this far down its shaft, on the axis: let go and it slides down
     spiral_step: float = 0.0008  # sunflower radius step: point k sits at step * sqrt(k)
     search_tries: int = 30
     insert_offset: tuple[float, float] = (0.0, 0.0)
     sag_gain: float = 0.15  # integral gain per tick on the palm position error
+    # At a pinch the wrist hangs about 0.16 m behind (-x) the gear's axis, as low as the gear's top, and the
+    # forearm rises from it; within this strip it is lower than another gear's top:
+    wrist_reach: float = 0.25  # the strip's length behind the pinched gear's axis
+    wrist_half_width: float = 0.05  # its half width (the wrist's radius, 35 mm, plus a margin)
 
 
 class GearExpert(PalmScript):
@@ -123,7 +133,10 @@ class GearExpert(PalmScript):
     # --- the script ----------------------------------------------------------------------------
 
     def _run(self) -> Iterator[ExpertCommand]:
-        for g in self.cfg.order:
+        remaining = list(self.cfg.order)
+        while remaining:
+            g = self._next_gear(remaining)
+            remaining.remove(g)
             for _ in range(self.cfg.pick_tries):  # a gear dropped on the way is picked again
                 if not (yield from self._pick(g)):
                     break
@@ -133,6 +146,25 @@ class GearExpert(PalmScript):
                     break
         while True:
             yield self._command(self.palm(), integrate=False)
+
+    def _next_gear(self, remaining: list[str]) -> str:
+        """The first of ``remaining`` whose pick is clear of the others still on the table.
+
+        At a top-down pinch the wrist sits about as low as the gear's top, behind it (-x): a gear lying there
+        takes the forearm's weight, the palm never reaches the grasp and the closing fingers tip the gear over.
+        The gear furthest back has none behind it, so one is always clear.
+        """
+
+        def blocked(g: str) -> bool:
+            return any(self._under_wrist(g, other) for other in remaining if other != g)
+
+        return next(g for g in remaining if not blocked(g))
+
+    def _under_wrist(self, g: str, other: str) -> bool:
+        """Whether ``other``'s disc overlaps the strip behind ``g`` where the wrist and forearm hang at its pinch."""
+        behind, aside = self.gear(g)[:2] - self.gear(other)[:2]
+        reach = get_gear(other).radius + self.cfg.wrist_half_width
+        return bool(0.0 < behind < self.cfg.wrist_reach + reach and abs(aside) < reach)
 
     def _grasp_point(self, g: str) -> np.ndarray:
         """The palm site that puts the pinch centre on ``g``'s axis with the palm face ``grasp_gap`` above its top."""
@@ -199,7 +231,7 @@ class GearExpert(PalmScript):
             shift = r * np.array([np.cos(k * GOLDEN_ANGLE), np.sin(k * GOLDEN_ANGLE), 0.0])
             yield from self._aim(g, shift)
             outcome = yield from self._descend(g, self.palm())
-            if outcome == "seated" and self._on_shaft(g):
+            if (outcome == "seated" and self._on_shaft(g)) or self._down_shaft(g):
                 self.log.append((g, "seated"))
                 return "seated"
             if not self._held(g):
@@ -214,6 +246,21 @@ class GearExpert(PalmScript):
         """Whether ``g``'s axis is within the clearance plus 1 mm of its shaft's."""
         shaft = np.array(scene.SHAFT_XY[scene.GEAR_NAMES.index(g)])
         return bool(np.linalg.norm(self.gear(g)[:2] - shaft) <= scene.CLEARANCE + 0.001)
+
+    def _bottom(self, g: str) -> float:
+        """Height of ``g``'s bottom face above the plate, m."""
+        return float(self.gear(g)[2] - get_gear(g).height / 2 - scene.PLATE_TOP)
+
+    def _down_shaft(self, g: str) -> bool:
+        """Whether ``g`` is on its shaft's axis and at least ``slide_depth`` down it, so the release seats it.
+
+        A descent can stop well short of the plate with the gear already there: the bore rubbing the shaft
+        reads as resistance, or, over a far shaft, the arm sags further as it reaches (mostly the torso's lean)
+        while the descent holds the vertical sag correction fixed, and the palm stops with no contact force to
+        read. Backing off and searching again only pulls the gear off; guided by the shaft, it slides the rest
+        of the way once the pinch opens.
+        """
+        return self._on_shaft(g) and self._bottom(g) < scene.SHAFT_LENGTH - self.cfg.slide_depth
 
     def _descend(self, g: str, top: np.ndarray) -> Iterator[ExpertCommand]:
         """Down from ``top`` at the insertion speed until the gear seats (``seated``) or meets resistance (``jam``).
@@ -230,7 +277,7 @@ class GearExpert(PalmScript):
         for _ in range(int(depth / (self.cfg.descend_speed * DT))):
             goal[2] -= self.cfg.descend_speed * DT
             yield self._command(goal, integrate=np.array([1.0, 1.0, 0.0]))
-            bottom = self.gear(g)[2] - get_gear(g).height / 2 - scene.PLATE_TOP
+            bottom = self._bottom(g)
             raw = np.array([self.palm_force(tau0), self.pad_load()])
             force, pads = raw[0] - base[0], abs(raw[1] - base[1])
             self.trace.append((bottom, force, pads))
