@@ -17,6 +17,8 @@ from services.common.tasks import DEMO_TASK
 
 REPO = Path(__file__).resolve().parent.parent
 DEMO_CHECKPOINT = REPO / "services/vla_server/checkpoints/demo"
+DEMO_SEED = 5000
+"""The first evaluation seed (``dexmode eval vla``'s default): a scene the demo checkpoint was not trained on."""
 GATEWAY = "http://127.0.0.1:8080"
 
 
@@ -48,7 +50,7 @@ def _line(snap: dict[str, Any]) -> str:
     )
 
 
-def run_autonomous_demo(out: Path, seconds: float = 10.0, seed: int = 1000) -> int:
+def run_autonomous_demo(out: Path, seconds: float = 10.0, seed: int = DEMO_SEED) -> int:
     from dexmode.launcher import Launcher, LaunchError
     from dexmode.report import load_series, plot_episode, write_gif
     from services.common.clients.robot import RobotGatewayClient
