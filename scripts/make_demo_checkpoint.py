@@ -1,7 +1,7 @@
 """Remake the demo checkpoint by the user's own pipeline: collect -> export -> train (DESIGN §12-14).
 
     .venv/bin/python scripts/make_demo_checkpoint.py --out out/demo_pipeline [--episodes 48] [--seed 1000] \
-        [--steps 8000] [--preset mini] [--install]
+        [--steps 8000] [--preset mini] [--install] [--collect-only]
 
 1. ``dexmode collect --task tabletop_pick``: the expert as a virtual operator through the teleop gateway and the
    robot gateway (lockstep sim), the three VLA cameras logged at 50 Hz. By default ``--no-copilot``: the expert's
@@ -14,8 +14,9 @@
 
 Each step's command line and JSON answer go to ``--out/pipeline.json``; ``--install`` copies the final
 checkpoint into ``services/vla_server/checkpoints/demo`` with that record and the collection seeds (which
-``dexmode eval vla`` refuses as evaluation seeds). Every step resumes: collection is skipped when
-``collect.json`` exists, export is idempotent, training continues with ``--resume``.
+``dexmode eval vla`` refuses as evaluation seeds). Every step resumes: collection goes on from
+``collect.json`` (a rerun with more ``--episodes`` collects only the rest, at the next seeds), export is
+idempotent, training continues with ``--resume`` (a larger ``--steps`` runs a new cosine from the last step).
 """
 
 from __future__ import annotations
@@ -59,19 +60,16 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=2e-3)
     parser.add_argument("--copilot", action="store_true", help="send the expert's pedal (IMCopilot holds)")
     parser.add_argument("--install", action="store_true", help="copy the result over the shipped demo checkpoint")
+    parser.add_argument("--collect-only", action="store_true", help="collect (the rest of) the episodes and stop")
     args = parser.parse_args()
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     steps: list[dict[str, Any]] = []
-    collect_json = out / "collect.json"
-    if collect_json.is_file():  # collected before: its step as recorded then
-        collected = json.loads(collect_json.read_text())
-        steps.append(collected["pipeline_step"])
-    else:
-        collected = run(["dexmode", "collect", "--task", TASK, "--episodes", str(args.episodes), "--seed",
-                         str(args.seed), "--json", "--out", str(out / "collect"),
-                         "--copilot" if args.copilot else "--no-copilot"], steps)  # fmt: skip
-        collect_json.write_text(json.dumps({**collected, "pipeline_step": steps[-1]}, indent=2) + "\n")
+    collected = collect(args, out, steps)
+    if args.collect_only:
+        summary = {k: collected[k] for k in ("success_rate", "wall_s")}
+        print(json.dumps(summary | {"episodes": len(collected["episodes"])}))
+        return
     good = [e["id"] for e in collected["episodes"] if e["success"]]
     if not good:
         raise SystemExit("no successful episode to train on")
@@ -89,6 +87,31 @@ def main() -> None:
     print(json.dumps(record, indent=2))
     if args.install:
         install(Path(trained["checkpoint"]), out, record)
+
+
+def collect(args: argparse.Namespace, out: Path, steps: list[dict[str, Any]]) -> dict[str, Any]:
+    """The demonstrations, collected in rounds: a rerun asking for more episodes collects only the rest.
+
+    ``collect.json`` keeps every round's episodes and command; round k starts at the seed after the last one.
+    """
+    collect_json = out / "collect.json"
+    collected: dict[str, Any] = {"episodes": [], "rounds": []}
+    if collect_json.is_file():
+        collected = json.loads(collect_json.read_text())
+        if "pipeline_step" in collected:  # a single round, as recorded before rounds existed
+            collected["rounds"] = [collected.pop("pipeline_step")]
+    steps.extend(collected["rounds"])
+    have = len(collected["episodes"])
+    if have < args.episodes:
+        answer = run(["dexmode", "collect", "--task", TASK, "--episodes", str(args.episodes - have), "--seed",
+                      str(args.seed + have), "--json", "--out", str(out / "collect"),
+                      "--copilot" if args.copilot else "--no-copilot"], steps)  # fmt: skip
+        collected = {**answer, "episodes": collected["episodes"] + answer["episodes"],
+                     "rounds": collected["rounds"] + [steps[-1]]}  # fmt: skip
+        collected["wall_s"] = round(sum(r["seconds"] for r in collected["rounds"]), 1)
+        collected["success_rate"] = sum(e["success"] for e in collected["episodes"]) / len(collected["episodes"])
+        collect_json.write_text(json.dumps(collected, indent=2) + "\n")
+    return collected
 
 
 def install(checkpoint: Path, out: Path, record: dict[str, Any]) -> None:
