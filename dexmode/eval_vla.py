@@ -71,8 +71,19 @@ def check_seeds(checkpoint: str | Path, seed: int, trials: int) -> None:
         )
 
 
-def run_trials(gateway: Any, task: str, seeds: list[int], progress_bar: bool = True, leave: bool = True) -> list[Trial]:
-    """One autonomous episode per seed on ``gateway`` (a ``RobotGatewayClient``)."""
+def run_trials(
+    gateway: Any,
+    task: str,
+    seeds: list[int],
+    progress_bar: bool = True,
+    leave: bool = True,
+    execution: dict[str, Any] | None = None,
+) -> list[Trial]:
+    """One autonomous episode per seed on ``gateway`` (a ``RobotGatewayClient``).
+
+    ``execution``: how the gateway executes chunks, as the episode's ``policy`` options (``chunk_threshold``,
+    ``temporal_ensemble``, ``num_steps``); None keeps the gateway's defaults.
+    """
     from tqdm import tqdm
 
     from services.common.tasks import task_info
@@ -81,6 +92,8 @@ def run_trials(gateway: Any, task: str, seeds: list[int], progress_bar: bool = T
     trials = []
     for seed in tqdm(seeds, desc=f"eval {task}", unit="trial", disable=not progress_bar, leave=leave):
         body = {"task": task, "instruction": info.instructions[0] if info.instructions else task}
+        if execution:
+            body["policy"] = dict(execution)
         eid = gateway.create_episode({**body, "mode": "autonomous", "seed": seed, "max_steps": info.max_steps})["id"]
         snap = gateway.get_episode(eid)
         while snap.get("status") in ("pending", "starting", "running"):
@@ -94,18 +107,22 @@ def run_trials(gateway: Any, task: str, seeds: list[int], progress_bar: bool = T
     return trials
 
 
-def summary(task: str, checkpoint: str, trials: list[Trial]) -> dict[str, Any]:
-    """The report ``--json`` prints."""
+def summary(task: str, checkpoint: str, trials: list[Trial], execution: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The report ``--json`` prints (``execution`` only when some chunk-execution setting was given)."""
     n = max(len(trials), 1)
-    return {
-        "task": task,
-        "checkpoint": checkpoint,
-        "trials": len(trials),
-        "seed": trials[0].seed if trials else None,
-        "success_rate": round(sum(t.success for t in trials) / n, 4),
-        "progress_mean": round(sum(t.progress for t in trials) / n, 4),
-        "per_trial": [{k: v for k, v in asdict(t).items() if k != "metrics"} for t in trials],
-    } | _pcr(trials)
+    return (
+        {
+            "task": task,
+            "checkpoint": checkpoint,
+            "trials": len(trials),
+            "seed": trials[0].seed if trials else None,
+            "success_rate": round(sum(t.success for t in trials) / n, 4),
+            "progress_mean": round(sum(t.progress for t in trials) / n, 4),
+            "per_trial": [{k: v for k, v in asdict(t).items() if k != "metrics"} for t in trials],
+        }
+        | _pcr(trials)
+        | ({"execution": dict(execution)} if execution else {})
+    )
 
 
 def _pcr(trials: list[Trial]) -> dict[str, float]:
@@ -118,9 +135,19 @@ def _pcr(trials: list[Trial]) -> dict[str, float]:
 
 
 def evaluate(
-    task: str, checkpoint: Path, trials: int, seed: int, gateway_url: str | None, log_dir: Path, leave: bool = True
+    task: str,
+    checkpoint: Path,
+    trials: int,
+    seed: int,
+    gateway_url: str | None,
+    log_dir: Path,
+    leave: bool = True,
+    execution: dict[str, Any] | None = None,
 ) -> dict:
-    """Start the stack (unless ``gateway_url``), run the trials, stop what was started."""
+    """Start the stack (unless ``gateway_url``), run the trials, stop what was started.
+
+    ``execution``: episode fields for how chunks are executed (see :func:`run_trials`); the report records them.
+    """
     from dexmode.launcher import Launcher
     from services.common.clients.robot import RobotGatewayClient
     from services.common.tasks import task_info
@@ -129,7 +156,8 @@ def evaluate(
     seeds = list(range(seed, seed + trials))
     if gateway_url:
         with RobotGatewayClient(gateway_url, None) as gw:
-            return summary(task, str(checkpoint), run_trials(gw, task, seeds, leave=leave))
+            return summary(task, str(checkpoint), run_trials(gw, task, seeds, leave=leave, execution=execution),
+                           execution)  # fmt: skip
     os.environ.setdefault("MUJOCO_GL", "egl")
     launcher = Launcher(only=["robot_gateway"], log_dir=log_dir)
     launcher.env.update(VLA_CHECKPOINT=str(checkpoint.resolve()), ROBOT_SCENE=task_info(task).scene)
@@ -138,7 +166,8 @@ def evaluate(
     launcher.start()
     try:
         with RobotGatewayClient("http://127.0.0.1:8080", None) as gw:
-            return summary(task, str(checkpoint), run_trials(gw, task, seeds, leave=leave))
+            return summary(task, str(checkpoint), run_trials(gw, task, seeds, leave=leave, execution=execution),
+                           execution)  # fmt: skip
     finally:
         launcher.stop()
 
@@ -298,6 +327,11 @@ def _command() -> Any:
         table: bool = typer.Option(False, "--table", help="the paper's Table II: every --variant on every task"),
         variants: list[str] = typer.Option(None, "--variant", help="--table: NAME=PATH (full, pi0, no_force, ...)"),
         tasks: str = typer.Option("all", help="--table: 'all' (the paper's four) or a comma list"),
+        chunk_threshold: int = typer.Option(
+            None, min=1, help="request the next chunk when fewer actions remain (default: the gateway's, 25 of 50)"
+        ),
+        temporal_ensemble: bool = typer.Option(False, help="average the overlapping chunks (ACT-style)"),
+        num_steps: int = typer.Option(None, min=1, help="Euler steps of the sampler (default: the server's)"),
     ) -> None:
         """N autonomous episodes of TASK; success by the task's rule, progress by its marks (--table: per cell)."""
         from dexmode.launcher import LaunchError
@@ -311,13 +345,16 @@ def _command() -> Any:
             else:
                 if variants:
                     raise ValidationError("--variant", "only with --table")
-                _single(task, checkpoint, trials, seed, gateway, out or Path("out/eval/vla"), as_json)
+                execution = {"chunk_threshold": chunk_threshold, "temporal_ensemble": temporal_ensemble or None,
+                             "num_steps": num_steps}  # fmt: skip
+                execution = {k: v for k, v in execution.items() if v is not None}
+                _single(task, checkpoint, trials, seed, gateway, out or Path("out/eval/vla"), as_json, execution)
         except (DexmodeError, LaunchError, OSError) as exc:
             typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
             raise typer.Exit(1) from None
 
     def _single(task: str | None, ck: Path | None, trials: int, seed: int, gateway: str | None, out: Path,
-                as_json: bool) -> None:  # fmt: skip
+                as_json: bool, execution: dict[str, Any]) -> None:  # fmt: skip
         from dexmode.demo_autonomous import DEMO_CHECKPOINT
         from services.common.tasks import task_info
 
@@ -327,7 +364,7 @@ def _command() -> Any:
         task_info(task)
         if not (ck / "config.json").is_file():
             raise ValidationError("--checkpoint", f"{ck} is not a checkpoint directory (no config.json)")
-        report = evaluate(task, ck, trials, seed, gateway, out / "logs")
+        report = evaluate(task, ck, trials, seed, gateway, out / "logs", execution=execution)
         out.mkdir(parents=True, exist_ok=True)
         (out / f"{task}.json").write_text(json.dumps(report, indent=2) + "\n")
         if as_json:

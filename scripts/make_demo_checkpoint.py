@@ -10,7 +10,9 @@
    policy that calls it below the demo's 80 % bar; ``--copilot`` collects that way;
 2. ``dexmode dataset export`` of the successful episodes into a LeRobotDataset v3.0;
 3. ``dexmode train vla --preset mini`` on it, from scratch, on the CPU (``tiny``'s action expert is narrower
-   than the action and cannot fit it: ``config.check_capacity``).
+   than the action and cannot fit it: ``config.check_capacity``), with the views shifted by up to 4 px and
+   0.02 rad of noise on the state (the reset's own noise on the joints the task never moves names each
+   episode, and without it the policy learns that name: ``benchmarks/vla_state_reliance.py``).
 
 Each step's command line and JSON answer go to ``--out/pipeline.json``; ``--install`` copies the final
 checkpoint into ``services/vla_server/checkpoints/demo`` with that record and the collection seeds (which
@@ -58,6 +60,8 @@ def main() -> None:
     parser.add_argument("--preset", default="mini")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the training step")
     parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--random-shift", type=int, default=4, help="pixels each training view is shifted by")
+    parser.add_argument("--state-noise", type=float, default=0.02, help="rad of noise on the training state")
     parser.add_argument("--copilot", action="store_true", help="send the expert's pedal (IMCopilot holds)")
     parser.add_argument("--install", action="store_true", help="copy the result over the shipped demo checkpoint")
     parser.add_argument("--collect-only", action="store_true", help="collect (the rest of) the episodes and stop")
@@ -77,7 +81,8 @@ def main() -> None:
     exported = run(["dexmode", "dataset", "export", "--out", str(out / "dataset"), *episodes, "--json"], steps)
     trained = run(["dexmode", "train", "vla", "--dataset", str(out / "dataset"), "--preset", args.preset, "--out",
                    str(out / "train"), "--steps", str(args.steps), "--batch-size", str(args.batch_size), "--lr",
-                   str(args.lr), "--threads", str(args.threads), "--resume", "--json"], steps)  # fmt: skip
+                   str(args.lr), "--random-shift", str(args.random_shift), "--state-noise", str(args.state_noise),
+                   "--threads", str(args.threads), "--resume", "--json"], steps)  # fmt: skip
     seeds = [e["seed"] for e in collected["episodes"]]
     record = {"task": TASK, "steps": steps, "collect": {k: collected[k] for k in ("success_rate", "wall_s")},
               "collected_episodes": len(collected["episodes"]), "trained_on_episodes": len(good),

@@ -42,6 +42,10 @@ def train_vla(
     val_frac: Annotated[float, typer.Option(help="Fraction of episodes held out for validation.")] = 0.1,
     frame_stride: Annotated[int, typer.Option(help="Use every N-th tick as a sample.")] = 1,
     color_jitter: Annotated[bool, typer.Option("--color-jitter/--no-color-jitter", help="Colour jitter.")] = True,
+    random_shift: Annotated[int, typer.Option(min=0, help="Shift each training view by up to N pixels.")] = 0,
+    state_noise: Annotated[
+        float, typer.Option(min=0.0, help="Std of Gaussian noise on the training state (rad).")
+    ] = 0.0,
     router_jitter: Annotated[float | None, typer.Option(help="MoE router input jitter (default: preset's).")] = None,
     keep: Annotated[int, typer.Option(help="Checkpoints kept.")] = 3,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda.")] = "auto",
@@ -65,7 +69,8 @@ def train_vla(
             batch_size=batch_size, lr=lr, warmup_steps=warmup_steps, min_lr_ratio=min_lr_ratio,
             weight_decay=weight_decay, ablation=ablation, key_map=load_key_map(key_map), init_from=init_from,
             resume=resume, stop_at=stop_at, seed=seed, save_every=save_every, val_every=val_every, log_every=log_every,
-            val_frac=val_frac, frame_stride=frame_stride, color_jitter=color_jitter, router_jitter=router_jitter,
+            val_frac=val_frac, frame_stride=frame_stride, color_jitter=color_jitter, random_shift=random_shift,
+            state_noise=state_noise, router_jitter=router_jitter,
             keep=keep, device=device, precision=precision, threads=threads, progress=not as_json,
             command=shlex.join(["dexmode", *sys.argv[1:]]),
         )  # fmt: skip

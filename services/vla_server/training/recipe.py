@@ -1,6 +1,10 @@
-"""The MoDE-VLA training recipe: ablations, the learning-rate schedule, colour jitter, per-sample noise, the loss.
+"""The MoDE-VLA training recipe: ablations, the learning-rate schedule, augmentation, per-sample noise, the loss.
 
-Randomness that touches a sample (flow noise ε, time t, colour jitter) comes from a generator seeded by
+Augmentation (training only): colour jitter (openpi's), a random shift of each view by up to a few pixels
+(DrQ's pad-and-crop), and Gaussian noise on the normalised state. The last two keep a small model on few
+demonstrations from reading the scene off the exact pixels and the exact reset pose of each episode.
+
+Randomness that touches a sample (flow noise ε, time t, the augmentations) comes from a generator seeded by
 ``(seed, step, sample index)``, so a batch's loss does not depend on how it is split across processes
 (2 ranks × b equal 1 rank × 2b) nor on where a run was resumed.
 
@@ -97,6 +101,36 @@ JITTER = (0.3, 0.4, 0.5)
 """Brightness, contrast, saturation strengths (openpi's ColorJitter)."""
 
 
+def random_shift(images: Float[Tensor, "v c s s"], rng: np.random.Generator, pad: int) -> Float[Tensor, "v c s s"]:
+    """Each view translated by its own integer ``(dy, dx)`` in ``[-pad, pad]``, edges replicated (DrQ)."""
+    if pad <= 0:
+        return images
+    s = images.shape[-1]
+    padded = nn.functional.pad(images, (pad, pad, pad, pad), mode="replicate")
+    dy, dx = rng.integers(0, 2 * pad + 1, size=(2, len(images)))
+    return torch.stack([padded[i, :, y : y + s, x : x + s] for i, (y, x) in enumerate(zip(dy, dx, strict=True))])
+
+
+@dataclass(frozen=True)
+class Augment:
+    """What :func:`collate` does to a training sample (validation: ``Augment.none()``).
+
+    Attributes:
+        jitter: openpi's colour jitter.
+        shift_px: each view shifted by up to this many pixels.
+        state_noise: std of Gaussian noise added to the normalised state: one value, or one per dim (the
+            trainer gives ``--state-noise`` in the state's own units divided by each dim's std).
+    """
+
+    jitter: bool = True
+    shift_px: int = 0
+    state_noise: float | np.ndarray = 0.0
+
+    @classmethod
+    def none(cls) -> Augment:
+        return cls(jitter=False)
+
+
 @dataclass(frozen=True)
 class Batch:
     """A collated batch: model inputs, the target chunk (normalised), its mask, and the flow noise and time."""
@@ -113,23 +147,33 @@ class Batch:
         )
 
 
-def collate(samples: Sequence[Sample], cfg: Any, seed: int, step: int, jitter: bool) -> Batch:
-    """Stack samples; draw each one's ε, t (``Beta(α, β)·scale + offset``) and jitter from its own generator."""
+def collate(samples: Sequence[Sample], cfg: Any, seed: int, step: int, augment: Augment | bool) -> Batch:
+    """Stack samples; draw each one's ε, t (``Beta(α, β)·scale + offset``) and augmentation from its own generator.
+
+    ``augment``: an :class:`Augment`, or a bool for colour jitter alone.
+    """
     from services.vla_server.model.observation import ModelInputs
 
-    images, noise, time = [], [], []
+    aug = augment if isinstance(augment, Augment) else Augment(jitter=bool(augment))
+    images, noise, time, states = [], [], [], []
     for s in samples:
         rng = sample_rng(seed, step, s.index)
         noise.append(torch.from_numpy(rng.standard_normal(tuple(s.actions.shape), dtype=np.float32)))
         time.append(rng.beta(cfg.time_beta_alpha, cfg.time_beta_beta) * cfg.time_scale + cfg.time_offset)
         x = s.images.float() / 255.0
-        images.append((color_jitter(x, rng, JITTER) if jitter else x) * 2.0 - 1.0)
+        x = color_jitter(x, rng, JITTER) if aug.jitter else x
+        images.append(random_shift(x, rng, aug.shift_px) * 2.0 - 1.0)
+        state = s.state
+        if np.any(np.asarray(aug.state_noise) > 0):
+            eps = torch.from_numpy(rng.standard_normal(tuple(state.shape), dtype=np.float32))
+            state = state + torch.as_tensor(aug.state_noise, dtype=torch.float32) * eps
+        states.append(state)
     inputs = ModelInputs(
         images=torch.stack(images),
         image_masks=torch.ones(len(samples), len(images[0]), dtype=torch.bool),
         tokens=torch.stack([s.tokens for s in samples]),
         token_mask=torch.stack([s.token_mask for s in samples]),
-        state=torch.stack([s.state for s in samples]),
+        state=torch.stack(states),
         force=torch.stack([s.force for s in samples]),
         tactile=torch.stack([s.tactile for s in samples]),
     )

@@ -42,6 +42,10 @@ class TrainArgs:
     val_samples: int = 256
     frame_stride: int = 1
     color_jitter: bool = True
+    random_shift: int = 0
+    """Pixels each training view is shifted by at most (0: none)."""
+    state_noise: float = 0.0
+    """Std of the Gaussian noise on the training state, in its own units (rad; 0: none)."""
     router_jitter: float | None = None
     """None = the preset's."""
     keep: int = 3

@@ -18,7 +18,7 @@ import torch.distributed as dist
 from torch.utils.data import DistributedSampler
 
 from services.vla_server.training import records
-from services.vla_server.training.recipe import VAL_STEP, Batch, FlowLoss, Schedule, collate
+from services.vla_server.training.recipe import VAL_STEP, Augment, Batch, FlowLoss, Schedule, collate
 from services.vla_server.training.setup import TrainArgs, build_model, datasets, init_distributed, model_config
 
 
@@ -59,6 +59,9 @@ class Trainer:
         if args.resume:
             self._resume()
         self.fingerprint = records.dataset_fingerprint(args.dataset)
+        # --state-noise is in the state's units (rad): per normalised dim, divided by that dim's std
+        noise = args.state_noise / self.train_ds.norm.std["state"] if args.state_noise > 0 else 0.0
+        self.augment = Augment(args.color_jitter, args.random_shift, noise)
         self._epoch_indices: tuple[int, list[int]] = (-1, [])
 
     # --- data ------------------------------------------------------------------------------------
@@ -72,7 +75,7 @@ class Trainer:
         b = self.args.batch_size
         idx = self._epoch_indices[1][k * b : (k + 1) * b]
         samples = [self.train_ds[i] for i in idx]
-        return collate(samples, self.cfg, self.args.seed, step, self.args.color_jitter).to(self.dist.device)
+        return collate(samples, self.cfg, self.args.seed, step, self.augment).to(self.dist.device)
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         bf16 = self.args.precision == "bf16" or (self.args.precision == "auto" and self.dist.device.type == "cuda")
@@ -117,7 +120,7 @@ class Trainer:
         err = weight = 0.0
         for start in range(0, len(pick), self.args.batch_size):
             samples = [self.val_ds[i] for i in pick[start : start + self.args.batch_size]]
-            batch = collate(samples, self.cfg, self.args.seed, VAL_STEP, jitter=False).to(self.dist.device)
+            batch = collate(samples, self.cfg, self.args.seed, VAL_STEP, Augment.none()).to(self.dist.device)
             w = self.loss.weight_sum(batch)
             with self._autocast():
                 _, m = self.loss(batch, w)

@@ -51,6 +51,14 @@ def dataset(redis_url: str, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def batch_indices(trainer: Trainer, step: int) -> list[int]:
+    """The sample indices of ``trainer``'s batch at ``step`` (its epoch's sampler order)."""
+    epoch, k = divmod(step, trainer.steps_per_epoch)
+    trainer.sampler.set_epoch(epoch)
+    b = trainer.args.batch_size
+    return list(trainer.sampler)[k * b : (k + 1) * b]
+
+
 def args(dataset: Path, out: Path, **kw: object) -> TrainArgs:
     base = TrainArgs(dataset=dataset, preset="tiny", out=out, steps=4, batch_size=2, lr=1e-3, warmup_steps=2)
     return replace(base, save_every=2, log_every=1, progress=False, **kw)  # type: ignore[arg-type]
@@ -75,7 +83,8 @@ def weights(ckpt: str | Path) -> dict[str, torch.Tensor]:
 
 def test_cli_trains_prints_json_and_the_loss_falls(dataset, tmp_path):
     out = tmp_path / "run"
-    r = cli("--dataset", str(dataset), *FAST, "--out", str(out), "--steps", "20", "--save-every", "10", "--json")
+    aug = ("--random-shift", "4", "--state-noise", "0.02")
+    r = cli("--dataset", str(dataset), *FAST, *aug, "--out", str(out), "--steps", "20", "--save-every", "10", "--json")
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert set(summary) == {"steps", "final_loss", "val_loss", "checkpoint", "samples_per_s"}
@@ -171,12 +180,58 @@ def test_flow_loss_equals_the_models_compute_loss(dataset, tmp_path):
     a = args(dataset, tmp_path)
     cfg = model_config(a)
     _, train, _ = datasets(a, cfg, make_tokenizer(cfg))
-    batch = recipe.collate([train[i] for i in (0, 7, 30)], cfg, seed=0, step=0, jitter=True)
+    batch = recipe.collate([train[i] for i in (0, 7, 30)], cfg, seed=0, step=0, augment=True)
     torch.manual_seed(0)
     model = ModeVLA(replace(cfg, mode=replace(cfg.mode, router_jitter=0.0))).train()
     ours, _ = recipe.FlowLoss(model)(batch, recipe.FlowLoss(model).weight_sum(batch))
     theirs, _ = model.compute_loss(batch.inputs, batch.actions, batch.mask, noise=batch.noise, time=batch.time)
     assert float(ours.detach()) == pytest.approx(float(theirs.detach()), rel=1e-6)
+
+
+def test_random_shift_translates_each_view_by_its_own_offset_and_replicates_the_edge():
+    img = torch.arange(2 * 1 * 6 * 6, dtype=torch.float32).reshape(2, 1, 6, 6)
+    assert torch.equal(recipe.random_shift(img, np.random.default_rng(0), 0), img)
+    rng = np.random.default_rng(3)
+    dy, dx = np.random.default_rng(3).integers(0, 5, size=(2, 2)) - 2  # the draw random_shift makes, pad 2
+    out = recipe.random_shift(img, rng, 2)
+    assert out.shape == img.shape
+    for v in range(2):
+        src_y = np.clip(np.arange(6) + dy[v], 0, 5)  # output pixel (y, x) reads input (y + dy, x + dx), clamped
+        src_x = np.clip(np.arange(6) + dx[v], 0, 5)
+        assert torch.equal(out[v, 0], img[v, 0][src_y][:, src_x])
+
+
+def test_training_augmentation_shifts_views_and_noises_the_state_and_validation_has_none(dataset, tmp_path):
+    from services.vla_server.model.tokenizer import make_tokenizer
+
+    a = args(dataset, tmp_path)
+    cfg = model_config(a)
+    _, train, _ = datasets(a, cfg, make_tokenizer(cfg))
+    samples = [train[i] for i in range(0, 64, 4)]
+    clean = recipe.collate(samples, cfg, seed=0, step=5, augment=recipe.Augment.none())
+    aug = recipe.Augment(jitter=False, shift_px=4, state_noise=0.1)
+    noisy = recipe.collate(samples, cfg, seed=0, step=5, augment=aug)
+    assert torch.equal(clean.inputs.images, torch.stack([s.images for s in samples]).float() / 127.5 - 1.0)
+    assert torch.equal(clean.inputs.state, torch.stack([s.state for s in samples]))
+    delta = (noisy.inputs.state - clean.inputs.state).flatten()
+    assert 0.08 < float(delta.std()) < 0.12 and abs(float(delta.mean())) < 0.02
+    views = zip(noisy.inputs.images.flatten(0, 1), clean.inputs.images.flatten(0, 1), strict=True)
+    moved = [not torch.equal(n, c) for n, c in views]
+    assert sum(moved) > 0.8 * len(moved)  # a view drawn (0, 0) stays put: 1 in 81
+    assert torch.equal(noisy.actions, clean.actions) and torch.equal(noisy.noise, clean.noise)  # targets untouched
+    again = recipe.collate(samples, cfg, seed=0, step=5, augment=aug)
+    assert torch.equal(again.inputs.images, noisy.inputs.images) and torch.equal(again.inputs.state, noisy.inputs.state)
+
+
+def test_state_noise_is_given_in_radians_and_scaled_by_each_dims_std(dataset, tmp_path):
+    trainer = Trainer(args(dataset, tmp_path, state_noise=0.02, random_shift=4))
+    std = trainer.train_ds.norm.std["state"]
+    np.testing.assert_allclose(trainer.augment.state_noise, 0.02 / std)
+    assert trainer.augment.shift_px == 4 and trainer.augment.jitter
+    batch = trainer.batch(0)
+    clean = recipe.collate([trainer.train_ds[i] for i in batch_indices(trainer, 0)], trainer.cfg, 0, 0, False)
+    raw = (batch.inputs.state - clean.inputs.state) * torch.from_numpy(std)  # back in radians
+    assert 0.017 < float(raw.std()) < 0.023
 
 
 # --- the data -----------------------------------------------------------------------------------
