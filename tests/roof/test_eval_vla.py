@@ -237,9 +237,15 @@ def test_a_checkpoint_that_holds_scores_zero(tmp_path: Path, redis_url: str) -> 
         report = _eval("--task", "tabletop_pick", "--checkpoint", str(hold), "--trials", "2", "--gateway", url,
                        "--out", str(tmp_path / "e"), cwd=tmp_path)  # fmt: skip
         chunks = _chunk_requests(url)
+        often = _eval("--task", "tabletop_pick", "--checkpoint", str(hold), "--trials", "1", "--gateway", url,
+                      "--chunk-threshold", "45", "--out", str(tmp_path / "e45"), cwd=tmp_path)  # fmt: skip
+        chunks_often = _chunk_requests(url)
     assert chunks["ok"] > 0 and chunks["failed"] == 0, chunks  # the VLA drove every tick: it held
     assert report["success_rate"] == 0.0 and report["progress_mean"] == 0.0, report
     assert [(t["seed"], t["steps"]) for t in report["per_trial"]] == [(5000, 500), (5001, 500)]
+    assert "execution" not in report and often["execution"] == {"chunk_threshold": 45}
+    per_episode, per_episode_often = chunks["ok"] / 2, chunks_often["ok"] - chunks["ok"]  # the counters are totals
+    assert per_episode_often > 3 * per_episode, (chunks, chunks_often)  # a chunk each ~5 ticks, not each ~25
 
 
 @pytest.mark.timeout(600)
