@@ -37,7 +37,7 @@ EXE = str(Path(sys.executable).with_name("dexmode"))
 
 
 def test_the_demo_checkpoints_training_seeds_are_read_and_an_overlap_refused() -> None:
-    assert training_seeds(DEMO_CHECKPOINT) == set(range(1000, 1160))  # its collection's seeds (pipeline.json)
+    assert training_seeds(DEMO_CHECKPOINT) == set(range(1000, 1240))  # its collection's seeds (pipeline.json)
     check_seeds(DEMO_CHECKPOINT, 5000, 20)
     with pytest.raises(ValidationError, match=r"seeds 1030\.\.1049 are among the checkpoint's training seeds"):
         check_seeds(DEMO_CHECKPOINT, 1030, 20)
