@@ -146,7 +146,7 @@ async def device_session(ws: WebSocket, core: TeleopCore) -> None:
             await ws.close(code=4503, reason="robot unavailable")
             return
         await core.wait_link()  # welcome says `link: up` once readings reach the robot
-        session.outbox.control(core.welcome(session))
+        session.outbox.greet(core.welcome(session))
         sender = asyncio.ensure_future(_send_loop(ws, core, session))
         while True:
             msg = await ws.receive()

@@ -49,6 +49,12 @@ class Outbox:
         self._queue.append(("control", msg))
         self._ready.set()
 
+    def greet(self, msg: dict[str, Any]) -> None:
+        """Queue the session's ``welcome`` ahead of everything: a robot tick may have arrived since the session
+        joined the fan-out, while the welcome waited for the link, and the protocol's first message is the welcome."""
+        self._queue.appendleft(("control", msg))
+        self._ready.set()
+
     def tick(self, tick: Tick) -> None:
         if self._has_tick:
             for i in range(len(self._queue) - 1, -1, -1):
