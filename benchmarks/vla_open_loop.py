@@ -35,7 +35,7 @@ GROUPS = {
 def main() -> int:
     from services.vla_server.model.checkpoint import load_checkpoint
     from services.vla_server.model.tokenizer import make_tokenizer
-    from services.vla_server.normalize import NormStats
+    from services.vla_server.normalize import load_norm_stats
     from services.vla_server.training.lerobot_data import LeRobotSource, TrainDataset
     from services.vla_server.training.recipe import collate
 
@@ -49,7 +49,7 @@ def main() -> int:
     torch.set_num_threads(1)
     model = load_checkpoint(args.checkpoint).eval()
     cfg = model.config
-    norm = NormStats.from_json(json.loads((args.checkpoint / "config.json").read_text())["extra"]["norm_stats"])
+    norm = load_norm_stats(str(args.checkpoint))
     source = LeRobotSource(args.dataset)
     ds = TrainDataset(source, source.episodes(), cfg, norm, make_tokenizer(cfg), stride=args.stride)
     rows: dict[str, dict[str, list[float]]] = {g: {"chunk": [], "first10": [], "motion": []} for g in GROUPS}

@@ -54,7 +54,7 @@ def idle_joints(state_std: np.ndarray) -> np.ndarray:
 def main() -> int:
     from services.vla_server.model.checkpoint import load_checkpoint
     from services.vla_server.model.tokenizer import make_tokenizer
-    from services.vla_server.normalize import NormStats
+    from services.vla_server.normalize import load_norm_stats
     from services.vla_server.training.lerobot_data import LeRobotSource, TrainDataset
     from services.vla_server.training.recipe import Augment, collate
 
@@ -70,7 +70,7 @@ def main() -> int:
     torch.set_num_threads(1)
     model = load_checkpoint(args.checkpoint).eval()
     cfg = model.config
-    norm = NormStats.from_json(json.loads((args.checkpoint / "config.json").read_text())["extra"]["norm_stats"])
+    norm = load_norm_stats(str(args.checkpoint))
     source = LeRobotSource(args.dataset)
     episodes = source.episodes()[: args.episodes]
     ds = TrainDataset(source, episodes, cfg, norm, make_tokenizer(cfg))
